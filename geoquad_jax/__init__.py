@@ -1,0 +1,73 @@
+"""geoquad-jax: geometric tracking control of a quadrotor on SE(3) (Lee, Leok & McClamroch 2010) in JAX."""
+
+from . import _so3 as so3
+from . import maneuvers
+from ._commands import MODE_NAMES, AttitudeCommand, Constant, PositionCommand, VelocityCommand, taylor
+from ._dynamics import StateDot, dynamics, mixer_matrix, saturate_wrench, thrusts_from_wrench, wrench_from_thrusts
+from ._integrators import INTEGRATORS
+from ._maneuver import Maneuver, Segment
+from ._simulate import Trajectory, closed_loop, make_step, simulate
+from ._types import (
+    FLAG_ATTITUDE_THRUST_GUARD,
+    FLAG_BAD_INITIAL_R,
+    FLAG_BAD_PARAMS,
+    FLAG_HEADING_DEGENERATE,
+    FLAG_NAMES,
+    FLAG_NONFINITE,
+    FLAG_THRUST_DEGENERATE,
+    AttitudeRef,
+    ControlOutput,
+    Gains,
+    PositionRef,
+    QuadParams,
+    State,
+    VelocityRef,
+    describe_flags,
+)
+from .controllers import AttitudeThrust, attitude_control, computed_attitude, position_control, velocity_control
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "so3",
+    "maneuvers",
+    "MODE_NAMES",
+    "AttitudeCommand",
+    "Constant",
+    "PositionCommand",
+    "VelocityCommand",
+    "taylor",
+    "StateDot",
+    "dynamics",
+    "mixer_matrix",
+    "saturate_wrench",
+    "thrusts_from_wrench",
+    "wrench_from_thrusts",
+    "INTEGRATORS",
+    "Maneuver",
+    "Segment",
+    "Trajectory",
+    "closed_loop",
+    "make_step",
+    "simulate",
+    "FLAG_ATTITUDE_THRUST_GUARD",
+    "FLAG_BAD_INITIAL_R",
+    "FLAG_BAD_PARAMS",
+    "FLAG_HEADING_DEGENERATE",
+    "FLAG_NAMES",
+    "FLAG_NONFINITE",
+    "FLAG_THRUST_DEGENERATE",
+    "AttitudeRef",
+    "ControlOutput",
+    "Gains",
+    "PositionRef",
+    "QuadParams",
+    "State",
+    "VelocityRef",
+    "describe_flags",
+    "AttitudeThrust",
+    "attitude_control",
+    "computed_attitude",
+    "position_control",
+    "velocity_control",
+]

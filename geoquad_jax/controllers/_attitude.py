@@ -1,0 +1,147 @@
+"""Attitude controlled flight mode (Section 4): the moment of eq. (11) and the thrust laws.
+
+The same moment law serves the position (eq. 20) and velocity (eq. 39) modes, with the
+computed attitude R_c in place of R_d.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from .. import _so3
+from .._types import FLAG_ATTITUDE_THRUST_GUARD, AttitudeRef, ControlOutput, Gains, QuadParams, State
+from ._common import finite_flag
+
+__all__ = ["AttitudeThrust", "attitude_errors", "attitude_moment", "attitude_control", "THRUST_KINDS"]
+
+THRUST_KINDS = ("eq15", "projected", "hover", "constant")
+
+
+@dataclass(frozen=True)
+class AttitudeThrust:
+    """How the attitude mode sets the total thrust (the paper leaves it open, Prop. 2).
+
+    kind:
+      * ``"eq15"`` — Proposition 2's altitude tracking thrust, eq. (15),
+        ``f = (kx (x3 - x3d) + kv (v3 - x3d') + m g - m x3d'') / (e3 . R e3)``, with the
+        denominator guarded: where ``|e3 . R e3| < c_min`` it is replaced by
+        ``sign(e3 . R e3) c_min`` and ``FLAG_ATTITUDE_THRUST_GUARD`` is set (eq. 16).
+      * ``"projected"`` — the bounded alternative ``f = (...) (e3 . R e3)``: the vertical part
+        of the position-mode thrust eq. (19); it never exceeds the numerator and goes to
+        zero smoothly as the body axis turns horizontal.
+      * ``"hover"`` — ``f = m g``.
+      * ``"constant"`` — ``f = value``.
+    """
+
+    kind: str = "eq15"
+    c_min: float = 0.1
+    value: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in THRUST_KINDS:
+            raise ValueError(f"AttitudeThrust.kind must be one of {THRUST_KINDS}, got {self.kind!r}")
+        if not (self.c_min > 0 and self.c_min <= 1):
+            raise ValueError(f"AttitudeThrust.c_min must be in (0, 1], got {self.c_min}")
+        if self.kind == "constant" and self.value is None:
+            raise ValueError("AttitudeThrust(kind='constant') needs value=")
+
+    @property
+    def needs_altitude(self) -> bool:
+        return self.kind in ("eq15", "projected")
+
+
+def as_thrust(thrust) -> AttitudeThrust:
+    if isinstance(thrust, AttitudeThrust):
+        return thrust
+    if isinstance(thrust, str):
+        return AttitudeThrust(kind=thrust)
+    if isinstance(thrust, (int, float)):
+        return AttitudeThrust(kind="constant", value=float(thrust))
+    raise TypeError(f"thrust must be an AttitudeThrust, one of {THRUST_KINDS} or a number, got {thrust!r}")
+
+
+def attitude_errors(R, Omega, Rd, Omegad):
+    """eR = (Rd^T R - R^T Rd)^vee / 2 (eq. 8) and eOmega = Omega - R^T Rd Omegad (eq. 9)."""
+    RdtR = _so3.mm(Rd.T, R)
+    eR = _so3.vee(RdtR)  # vee of (RdtR - RdtR^T)/2
+    RtRd = RdtR.T
+    eOmega = Omega - _so3.mv(RtRd, Omegad)
+    return eR, eOmega, RtRd
+
+
+def attitude_moment(R, Omega, Rd, Omegad, Omegad_dot, J, kR, kOmega):
+    """Moment of eq. (11) (= eq. 20 and 39 with R_c):
+
+    ``M = -kR eR - kOmega eOmega + Omega x J Omega - J (hat(Omega) R^T Rd Omegad - R^T Rd Omegad_dot)``.
+
+    Returns ``(M, eR, eOmega)``.
+    """
+    eR, eOmega, RtRd = attitude_errors(R, Omega, Rd, Omegad)
+    w = _so3.mv(RtRd, Omegad)
+    wdot = _so3.mv(RtRd, Omegad_dot)
+    M = (
+        -kR * eR
+        - kOmega * eOmega
+        + _so3.cross(Omega, _so3.mv(J, Omega))
+        - _so3.mv(J, _so3.cross(Omega, w) - wdot)
+    )
+    return M, eR, eOmega
+
+
+def _axis(k, i):
+    k = jnp.asarray(k)
+    return k[i] if k.ndim else k
+
+
+def attitude_thrust(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust: AttitudeThrust):
+    """Total thrust in attitude mode (Prop. 2, eq. 15, or an alternative). Returns (f, flags)."""
+    dtype = s.x.dtype
+    c = s.R[2, 2]  # e3 . R e3
+    ex3 = s.x[2] - ref.x3d
+    ev3 = s.v[2] - ref.x3d_dot
+    num = _axis(k.kx, 2) * ex3 + _axis(k.kv, 2) * ev3 + p.m * p.g - p.m * ref.x3d_ddot
+    flags = jnp.zeros((), jnp.int32)
+    if thrust.kind == "eq15":
+        guard = jnp.abs(c) < thrust.c_min
+        cg = jnp.where(guard, jnp.where(c < 0, -thrust.c_min, thrust.c_min), c)
+        f = num / cg
+        flags = jnp.where(guard, FLAG_ATTITUDE_THRUST_GUARD, 0).astype(jnp.int32)
+    elif thrust.kind == "projected":
+        f = num * c
+    elif thrust.kind == "hover":
+        f = p.m * p.g + 0.0 * c
+    else:
+        f = jnp.asarray(thrust.value, dtype) + 0.0 * c
+    return jnp.asarray(f, dtype), flags, ex3, ev3
+
+
+def attitude_control(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust="eq15") -> ControlOutput:
+    """Attitude controlled flight mode: moment eq. (11), thrust per ``thrust`` (eq. 15 by default).
+
+    Uses kR, kOmega, and (for the altitude thrust laws) the third component of kx, kv.
+    """
+    thrust = as_thrust(thrust)
+    M, eR, eOmega = attitude_moment(s.R, s.omega, ref.Rd, ref.Omegad, ref.Omegad_dot, p.J, k.kR, k.kOmega)
+    f, flags, ex3, ev3 = attitude_thrust(s, ref, p, k, thrust)
+    z = jnp.zeros((), s.x.dtype)
+    if thrust.needs_altitude:
+        ex = jnp.stack([z, z, ex3])
+        ev = jnp.stack([z, z, ev3])
+    else:
+        ex = ev = jnp.zeros(3, s.x.dtype)
+    out = ControlOutput(
+        f=f,
+        M=M,
+        ex=ex,
+        ev=ev,
+        eR=eR,
+        eOmega=eOmega,
+        Psi=_so3.psi(s.R, ref.Rd),
+        Rc=jnp.asarray(ref.Rd, s.x.dtype),
+        Omegac=jnp.asarray(ref.Omegad, s.x.dtype),
+        Omegac_dot=jnp.asarray(ref.Omegad_dot, s.x.dtype),
+        flags=flags,
+    )
+    return finite_flag(out)

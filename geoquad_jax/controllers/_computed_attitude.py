@@ -1,0 +1,97 @@
+"""The computed attitude R_c and its exact derivatives Omega_c, dOmega_c/dt.
+
+Position mode (eqs. 22-23, 36) and velocity mode (eqs. 41-42, 52) both build
+``R_c = [b1c, b3c x b1c, b3c]`` from a force vector
+
+    A = -kx ex - kv ev - m g e3 + m xdd            (position, eq. 23)
+    A = -kv ev - m g e3 + m vd_dot                  (velocity, eq. 42)
+
+with ``b3c = -A / ||A||`` and ``b1c = Proj[b1d] = -(b3c x (b3c x b1d)) / ||b3c x b1d||``.
+Given A, b1d and their first two time derivatives **along the closed-loop model flow**
+(the callers compute dA/dt and d2A/dt2 from eq. (3) with the computed thrust and its own
+derivative), Taylor-mode differentiation (``jax.experimental.jet``) of the map
+``(A, b1d) -> R_c`` gives dR_c/dt and d2R_c/dt2 exactly, and
+
+    Omega_c = (R_c^T dR_c/dt)^vee,     dOmega_c/dt = (R_c^T d2R_c/dt2)^vee          (eq. 22)
+
+(the second identity holds because dR_c^T/dt dR_c/dt is symmetric).  No finite
+differences, nothing dropped.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax.experimental.jet import jet
+
+from .. import _so3
+from .._types import FLAG_HEADING_DEGENERATE, FLAG_THRUST_DEGENERATE
+
+__all__ = ["computed_attitude", "rc_from_force"]
+
+
+def _tol(dtype):
+    return jnp.sqrt(jnp.finfo(dtype).eps)
+
+
+def rc_from_force(A, b1d):
+    """``R_c`` of eqs. (22)-(23), (36) (or (41)-(42), (52)) from the force vector ``A``
+    and the desired heading ``b1d``.  ``(3,), (3,) -> (3, 3)``.
+
+    Norms use the double-``where`` form; callers replace degenerate inputs first.
+    """
+    b3c = -A / _nz(_so3.safe_norm(A))
+    C = _so3.cross(b3c, b1d)  # b3c x b1d; b2c = C / ||C||
+    b2c = C / _nz(_so3.safe_norm(C))
+    b1c = _so3.cross(b2c, b3c)  # = -(b3c x (b3c x b1d)) / ||b3c x b1d||, eq. (36)
+    return jnp.stack([b1c, b2c, b3c], axis=1)
+
+
+def _nz(n):
+    return jnp.where(n > 0, n, 1.0)
+
+
+def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, heading_tol=None):
+    """``(R_c, Omega_c, dOmega_c/dt, flags)`` from A, b1d and two derivatives of each.
+
+    ``R`` (the current attitude) and ``scale`` (a force scale, m g) define the defined
+    fallback used when the construction is degenerate:
+
+    * ``||A|| <= sqrt(eps) * scale`` (eq. 24 / 43 violated): ``b3c`` is taken as the current
+      ``R e3``, with zero derivatives, and ``FLAG_THRUST_DEGENERATE`` is set;
+    * ``b1d`` within ``heading_tol`` (the sine of the angle; default ``sqrt(eps)``) of
+      parallel to ``b3c``: the current body axis ``R e1``
+      (or ``R e2`` if that too is parallel) is projected instead, with zero derivatives,
+      and ``FLAG_HEADING_DEGENERATE`` is set.
+
+    The values then stay finite and the sample is flagged, never a silent NaN.
+    """
+    dtype = A.dtype
+    tol = _tol(dtype)
+    e1, e2, e3 = jnp.eye(3, dtype=dtype)
+    zero = jnp.zeros(3, dtype)
+
+    nA = _so3.safe_norm(A)
+    degA = nA <= tol * scale
+    A = jnp.where(degA, -scale * _so3.mv(R, e3), A)
+    A_dot = jnp.where(degA, zero, A_dot)
+    A_ddot = jnp.where(degA, zero, A_ddot)
+
+    b3c = -A / _nz(_so3.safe_norm(A))
+
+    htol = tol if heading_tol is None else heading_tol
+
+    def parallel(b):
+        c = _so3.cross(b3c, b)
+        return _so3.safe_norm(c) <= htol * _so3.safe_norm(b)
+
+    degH = parallel(b1d)
+    alt = jnp.where(parallel(_so3.mv(R, e1)), _so3.mv(R, e2), _so3.mv(R, e1))
+    b1d = jnp.where(degH, alt, b1d)
+    b1d_dot = jnp.where(degH, zero, b1d_dot)
+    b1d_ddot = jnp.where(degH, zero, b1d_ddot)
+
+    Rc, (Rc_dot, Rc_ddot) = jet(rc_from_force, (A, b1d), ((A_dot, A_ddot), (b1d_dot, b1d_ddot)))
+    Omegac = _so3.vee(_so3.mm(Rc.T, Rc_dot))
+    Omegac_dot = _so3.vee(_so3.mm(Rc.T, Rc_ddot))
+    flags = jnp.where(degA, FLAG_THRUST_DEGENERATE, 0) | jnp.where(degH, FLAG_HEADING_DEGENERATE, 0)
+    return Rc, Omegac, Omegac_dot, flags.astype(jnp.int32)

@@ -1,0 +1,79 @@
+"""Named maneuvers: :func:`paper_section7` (Section 7, (a)-(e)) and simple building blocks."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from . import _so3
+from ._commands import AttitudeCommand, PositionCommand, VelocityCommand
+from ._maneuver import Maneuver, Segment
+
+__all__ = ["paper_section7", "hover", "SECTION7_X3D", "SECTION7_HEADING_TOL"]
+
+# Altitude commands for the attitude segments, which the paper does not print: each holds
+# the altitude that the preceding segment's command reaches at the switch
+# (x3d(4) = -0.1 * 4 = -0.4 for (b), from v_d of (a); x3d(8) = 0 for (d), from x_d of (c)).
+SECTION7_X3D = {"b": -0.4, "d": 0.0}
+
+# As printed, segment (c) starts ~5 m ahead of x_d(6) = 8 m and the commanded force turns
+# b3c within a few degrees of b1d = e1; it then passes (almost) through b1d at t ~ 6.08 s,
+# where Proj[b1d] of eq. (36) is undefined and the exact Omega_c grows like 1/sin.  The
+# reproduction treats sin(b3c, b1d) < 0.1 as degenerate (flagged fallback heading).
+SECTION7_HEADING_TOL = 0.1
+
+
+def _vd_a(t):
+    return jnp.stack([1.0 + 0.5 * t, 0.2 * jnp.sin(2 * jnp.pi * t), -0.1 + 0.0 * t])
+
+
+def _Rd_b(t):
+    e2 = jnp.asarray([0.0, 1.0, 0.0], jnp.result_type(t))
+    return _so3.exp(2 * jnp.pi * (t - 4.0) * e2)
+
+
+def _xd_c(t):
+    z = 0.0 * t
+    return jnp.stack([14.0 - t, z, z])
+
+
+def _Rd_d(t):
+    e1 = jnp.asarray([1.0, 0.0, 0.0], jnp.result_type(t))
+    return _so3.exp(2 * jnp.pi * (t - 8.0) * e1)
+
+
+def _xd_e(t):
+    z = 0.0 * t
+    return jnp.stack([20.0 - 5.0 / 3.0 * t, z, z])
+
+
+def paper_section7(thrust="projected", heading_tol: float | None = SECTION7_HEADING_TOL) -> Maneuver:
+    """Section 7's five-mode maneuver, exactly as printed (t in [0, 12]):
+
+    (a) velocity, t in [0, 4):  v_d = [1 + 0.5 t, 0.2 sin(2 pi t), -0.1], b1d = e1
+    (b) attitude, t in [4, 6):  R_d = exp(2 pi (t - 4) hat(e2))  (720 deg about e2)
+    (c) position, t in [6, 8):  x_d = [14 - t, 0, 0], b1d = e1
+    (d) attitude, t in [8, 9):  R_d = exp(2 pi (t - 8) hat(e1))  (360 deg about e1)
+    (e) position, t in [9, 12]: x_d = [20 - 5t/3, 0, 0], b1d = e2
+
+    ``thrust`` is the attitude-mode thrust law of (b) and (d) (the paper leaves it open;
+    default ``"projected"``, the bounded alternative to eq. (15), which loses about the
+    paper's "1 meter" of altitude in (b); see :class:`~geoquad_jax.AttitudeThrust`), with the
+    altitude commands of :data:`SECTION7_X3D`.  ``heading_tol``: see
+    :data:`SECTION7_HEADING_TOL` (``None`` gives the bare eq. (36), which diverges in (c)).
+    Initial state: x = v = Omega = 0, R = I.
+    """
+    return Maneuver(
+        [
+            Segment(0.0, VelocityCommand(vd=_vd_a, b1d=(1.0, 0.0, 0.0), heading_tol=heading_tol)),
+            Segment(4.0, AttitudeCommand(Rd=_Rd_b, thrust=thrust, x3d=SECTION7_X3D["b"])),
+            Segment(6.0, PositionCommand(xd=_xd_c, b1d=(1.0, 0.0, 0.0), heading_tol=heading_tol)),
+            Segment(8.0, AttitudeCommand(Rd=_Rd_d, thrust=thrust, x3d=SECTION7_X3D["d"])),
+            Segment(9.0, PositionCommand(xd=_xd_e, b1d=(0.0, 1.0, 0.0), heading_tol=heading_tol)),
+        ],
+        name="paper_section7",
+    )
+
+
+def hover(x=(0.0, 0.0, 0.0), b1d=(1.0, 0.0, 0.0)) -> Maneuver:
+    """Position mode holding a constant point with a constant heading."""
+    return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d)))], name="hover")
