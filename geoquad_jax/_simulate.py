@@ -13,6 +13,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._dynamics import dynamics, saturate_wrench
 from ._integrators import INTEGRATORS
@@ -143,6 +144,27 @@ def _finite_state(s):
     )
 
 
+def _check_commands(maneuver: Maneuver):
+    """Sample each segment's command at its start time; a non-finite value is an error.
+
+    Skipped for commands whose ``params`` are traced (batched), where the per-sample
+    FLAG_NONFINITE reports it instead."""
+    for i, seg in enumerate(maneuver.segments):
+        c = seg.command
+        leaves = jax.tree_util.tree_leaves(c.params)
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            continue
+        ref = c.sample(jnp.asarray(seg.t_start, jnp.result_type(float)))
+        for name, val in vars(ref).items():
+            if isinstance(val, jax.core.Tracer):  # inside someone's jit: cannot look
+                return
+            a = np.asarray(val)
+            if not np.all(np.isfinite(a)):
+                raise ValueError(
+                    f"the command of segment {i} ({type(c).__name__}) is not finite at t = {seg.t_start}: {name} = {a}"
+                )
+
+
 def simulate(
     s0: State,
     maneuver,
@@ -181,6 +203,7 @@ def simulate(
         motor_limit = float(motor_limit)
         if not motor_limit > 0:
             raise ValueError(f"motor_limit must be > 0, got {motor_limit}")
+    _check_commands(maneuver)
     return _simulate(
         s0,
         maneuver,

@@ -158,8 +158,8 @@ def log(R):
     diag = jnp.diagonal(B)
     i = jnp.argmax(diag)
     col = B[:, i]
-    denom = jnp.sqrt(jnp.maximum(diag[i], jnp.finfo(R.dtype).tiny) * (1.0 - c))
-    denom = jnp.where(near_pi, denom, 1.0)
+    arg = jnp.where(near_pi, jnp.maximum(diag[i], jnp.finfo(R.dtype).tiny) * (1.0 - c), 1.0)
+    denom = jnp.sqrt(arg)  # double-where: finite gradients away from pi
     n = col / denom
     # fix the sign of n from the skew part (sin(theta) n)
     sgn = jnp.where(jnp.dot(n, w_skew) < 0.0, -1.0, 1.0)
@@ -168,8 +168,13 @@ def log(R):
 
 
 def psi(R, Rd):
-    """Attitude error function, eq. (6): ``Psi = tr(I - Rd^T R) / 2`` in [0, 2]."""
-    return 0.5 * (3.0 - jnp.sum(Rd * R))
+    """Attitude error function, eq. (6): ``Psi = tr(I - Rd^T R) / 2`` in [0, 2].
+
+    Evaluated as ``||R - Rd||_F^2 / 4``, which equals eq. (6) for rotations and has no
+    cancellation near ``R = Rd`` (non-negative and accurate in float32 too).
+    """
+    D = R - Rd
+    return 0.25 * jnp.sum(D * D)
 
 
 def orthogonality_error(R):

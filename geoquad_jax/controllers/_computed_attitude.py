@@ -9,8 +9,9 @@ Position mode (eqs. 22-23, 36) and velocity mode (eqs. 41-42, 52) both build
 with ``b3c = -A / ||A||`` and ``b1c = Proj[b1d] = -(b3c x (b3c x b1d)) / ||b3c x b1d||``.
 Given A, b1d and their first two time derivatives **along the closed-loop model flow**
 (the callers compute dA/dt and d2A/dt2 from eq. (3) with the computed thrust and its own
-derivative), Taylor-mode differentiation (``jax.experimental.jet``) of the map
-``(A, b1d) -> R_c`` gives dR_c/dt and d2R_c/dt2 exactly, and
+derivative), the chain rule through the two normalizations and the cross products gives
+dR_c/dt and d2R_c/dt2 exactly (:func:`_unit_jet`; a test holds it equal to Taylor-mode AD,
+``jax.experimental.jet``, of :func:`rc_from_force`), and
 
     Omega_c = (R_c^T dR_c/dt)^vee,     dOmega_c/dt = (R_c^T d2R_c/dt2)^vee          (eq. 22)
 
@@ -21,12 +22,11 @@ differences, nothing dropped.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax.experimental.jet import jet
 
 from .. import _so3
 from .._types import FLAG_HEADING_DEGENERATE, FLAG_THRUST_DEGENERATE
 
-__all__ = ["computed_attitude", "rc_from_force"]
+__all__ = ["computed_attitude", "rc_from_force", "rc_jet"]
 
 
 def _tol(dtype):
@@ -48,6 +48,36 @@ def rc_from_force(A, b1d):
 
 def _nz(n):
     return jnp.where(n > 0, n, 1.0)
+
+
+def _unit_jet(a, a1, a2):
+    """u = a/||a|| and its first two time derivatives, given a, a', a''.
+
+    n = ||a||, n' = u.a', u' = (a' - u n')/n, n'' = u'.a' + u.a'', u'' = (a'' - 2 u' n' - u n'')/n.
+    """
+    n = _nz(_so3.safe_norm(a))
+    u = a / n
+    n1 = _so3.dot(u, a1)
+    u1 = (a1 - u * n1) / n
+    n2 = _so3.dot(u1, a1) + _so3.dot(u, a2)
+    u2 = (a2 - 2.0 * u1 * n1 - u * n2) / n
+    return u, u1, u2
+
+
+def _cross_jet(a, a1, a2, b, b1, b2):
+    """a x b and its first two derivatives (Leibniz rule)."""
+    c = _so3.cross
+    return c(a, b), c(a1, b) + c(a, b1), c(a2, b) + 2.0 * c(a1, b1) + c(a, b2)
+
+
+def rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot):
+    """``R_c`` of :func:`rc_from_force` with its first two time derivatives (chain rule)."""
+    b3, b3_1, b3_2 = _unit_jet(-A, -A_dot, -A_ddot)  # eq. (23)
+    C, C1, C2 = _cross_jet(b3, b3_1, b3_2, b1d, b1d_dot, b1d_ddot)
+    b2, b2_1, b2_2 = _unit_jet(C, C1, C2)  # b2c = b3c x b1c = (b3c x b1d)/||b3c x b1d||
+    b1, b1_1, b1_2 = _cross_jet(b2, b2_1, b2_2, b3, b3_1, b3_2)  # b1c = b2c x b3c, eq. (36)
+    stack = lambda u, v, w: jnp.stack([u, v, w], axis=1)  # noqa: E731
+    return stack(b1, b2, b3), stack(b1_1, b2_1, b3_1), stack(b1_2, b2_2, b3_2)
 
 
 def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, heading_tol=None):
@@ -90,7 +120,7 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
     b1d_dot = jnp.where(degH, zero, b1d_dot)
     b1d_ddot = jnp.where(degH, zero, b1d_ddot)
 
-    Rc, (Rc_dot, Rc_ddot) = jet(rc_from_force, (A, b1d), ((A_dot, A_ddot), (b1d_dot, b1d_ddot)))
+    Rc, Rc_dot, Rc_ddot = rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot)
     Omegac = _so3.vee(_so3.mm(Rc.T, Rc_dot))
     Omegac_dot = _so3.vee(_so3.mm(Rc.T, Rc_ddot))
     flags = jnp.where(degA, FLAG_THRUST_DEGENERATE, 0) | jnp.where(degH, FLAG_HEADING_DEGENERATE, 0)

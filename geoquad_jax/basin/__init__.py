@@ -1,0 +1,81 @@
+"""Basin-of-attraction studies (issue 3): sampling, the compiled summary rollout,
+classification, certified regions (Props. 1, 3, 4, 6, 7), a chunked resumable sharded
+runner, figures and the ``geoquad basin`` command.
+
+Quick start::
+
+    from geoquad_jax import basin
+    cfg = basin.BasinConfig(mode="attitude", n_samples=2048, t_final=4.0, dt=2e-3)
+    res = basin.run_study(cfg, out="basin_out")         # chunks + manifest in basin_out/
+    print(res.summary_table())
+    basin.plot_study(res, "basin_out")                   # PNG figures
+"""
+
+from ._analysis import binned_fraction, summarize, summary_table, weighted_fraction, wilson_interval
+from ._certify import REGIONS, certified_regions, prop1_omega_bound
+from ._runner import DEFAULT_CHUNK, StudyResult, compile_chunk, load_study, run_study
+from ._sampling import InitialConditions, haar_angle_cdf, sample_initial_conditions, sample_one, uniform_direction
+from ._study import (
+    BAD_SET_TOL,
+    CLASS_NAMES,
+    CONVERGED,
+    DIVERGED,
+    MODES,
+    NONFINITE,
+    NOT_CONVERGED,
+    BasinConfig,
+    StepErrors,
+    Summary,
+    classify,
+    default_command,
+    make_sample_fn,
+    summarize_errors,
+    summary_init,
+    summary_update,
+)
+
+
+def plot_study(result, out_dir, **kw):
+    """Write the study's PNG figures into ``out_dir``; returns their paths (see _plots)."""
+    from ._plots import plot_study as _plot
+
+    return _plot(result, out_dir, **kw)
+
+
+__all__ = [
+    "BasinConfig",
+    "StudyResult",
+    "run_study",
+    "load_study",
+    "compile_chunk",
+    "DEFAULT_CHUNK",
+    "sample_initial_conditions",
+    "sample_one",
+    "InitialConditions",
+    "haar_angle_cdf",
+    "uniform_direction",
+    "classify",
+    "summarize_errors",
+    "summary_init",
+    "summary_update",
+    "make_sample_fn",
+    "Summary",
+    "StepErrors",
+    "default_command",
+    "certified_regions",
+    "prop1_omega_bound",
+    "REGIONS",
+    "summarize",
+    "summary_table",
+    "wilson_interval",
+    "weighted_fraction",
+    "binned_fraction",
+    "plot_study",
+    "MODES",
+    "CLASS_NAMES",
+    "CONVERGED",
+    "NOT_CONVERGED",
+    "DIVERGED",
+    "NONFINITE",
+    "BAD_SET_TOL",
+]

@@ -1,0 +1,170 @@
+"""Statistics of a basin study: class counts, Haar-weighted fractions with Wilson bands,
+certified-region results (Props. 1, 3, 4, 6, 7), and a printed summary table.
+
+Weighted fractions (stratified sampling) use the Haar importance weights w_i and the
+Kish effective sample size n_eff = (sum w)^2 / sum w^2 in the Wilson interval.
+Non-finite samples are counted, listed and excluded from every fraction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._certify import REGIONS, certified_regions
+from ._study import CLASS_NAMES, CONVERGED, DIVERGED, NONFINITE, NOT_CONVERGED
+
+__all__ = ["wilson_interval", "weighted_fraction", "summarize", "summary_table", "binned_fraction"]
+
+
+def wilson_interval(p, n, z: float = 1.96):
+    """Wilson score interval for a proportion ``p`` from ``n`` (effective) trials -> (lo, hi)."""
+    p = np.asarray(p, float)
+    n = np.asarray(n, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        denom = 1.0 + z * z / n
+        center = (p + z * z / (2 * n)) / denom
+        half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo = np.where(n > 0, center - half, 0.0)
+    hi = np.where(n > 0, center + half, 1.0)
+    return np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+
+
+def weighted_fraction(success, weight=None):
+    """(fraction, n_eff) of ``success`` under weights (uniform if None)."""
+    s = np.asarray(success, bool)
+    if s.size == 0:
+        return float("nan"), 0.0
+    w = np.ones(s.shape) if weight is None else np.asarray(weight, float)
+    sw = w.sum()
+    if sw <= 0:
+        return float("nan"), 0.0
+    return float((w * s).sum() / sw), float(sw * sw / (w * w).sum())
+
+
+def binned_fraction(x, success, weight, edges, z=1.96):
+    """Per bin of ``x``: (fraction, lo, hi, count)."""
+    x = np.asarray(x, float)
+    k = np.clip(np.digitize(x, edges) - 1, 0, len(edges) - 2)
+    nb = len(edges) - 1
+    frac = np.full(nb, np.nan)
+    neff = np.zeros(nb)
+    count = np.zeros(nb, int)
+    for b in range(nb):
+        sel = k == b
+        count[b] = int(sel.sum())
+        if count[b]:
+            frac[b], neff[b] = weighted_fraction(np.asarray(success)[sel], np.asarray(weight)[sel])
+    lo, hi = wilson_interval(np.nan_to_num(frac), neff, z)
+    return frac, lo, hi, count
+
+
+def summarize(result, psi1=None, max_list: int = 20) -> dict:
+    """A dict of the study's statistics (see :func:`summary_table` for the printed form)."""
+    cfg = result.config
+    d = result.data
+    cls = np.asarray(d["cls"])
+    idx = np.asarray(d["index"])
+    finite = cls != NONFINITE
+    w = np.asarray(d["weight"], float)
+    n = len(cls)
+    counts = {CLASS_NAMES[c]: int((cls == c).sum()) for c in range(4)}
+    frac, neff = weighted_fraction(cls[finite] == CONVERGED, w[finite])
+    lo, hi = wilson_interval(frac, neff)
+    regions = certified_regions(cfg.mode, d["psi0"], d["eomega0"], cfg.lam_max, cfg.kR, cfg.psi1 if psi1 is None else psi1)
+    reg = {}
+    for name in REGIONS[cfg.mode]:
+        inside = np.asarray(regions[name]) & finite
+        outside = ~np.asarray(regions[name]) & finite
+        c_in = cls[inside]
+        fail = inside & (cls != CONVERGED)
+        fail_hard = inside & ((cls == DIVERGED) | (cls == NONFINITE))
+        f_out, n_out = weighted_fraction(cls[outside] == CONVERGED, w[outside])
+        f_in, n_in = weighted_fraction(c_in == CONVERGED, w[inside])
+        reg[name] = {
+            "certified": int(inside.sum()),
+            "certified_converged": int((c_in == CONVERGED).sum()),
+            "certified_not_converged": int((c_in == NOT_CONVERGED).sum()),
+            "certified_diverged": int((c_in == DIVERGED).sum()),
+            "certified_failing_indices": idx[fail][:max_list].tolist(),
+            "n_certified_failing": int(fail.sum()),
+            "n_certified_diverged_or_nonfinite": int(fail_hard.sum()),
+            "certified_mass": weighted_fraction(inside[finite], w[finite])[0],
+            "converged_fraction_inside": f_in,
+            "outside": int(outside.sum()),
+            "converged_fraction_outside": f_out,
+            "converged_fraction_outside_wilson": tuple(float(v) for v in wilson_interval(f_out, n_out)),
+        }
+    tc = np.asarray(d["t_conv"], float)
+    conv = cls == CONVERGED
+    out = {
+        "mode": cfg.mode,
+        "n": n,
+        "t_final": cfg.t_final,
+        "dt": cfg.dt,
+        "dtype": cfg.dtype,
+        "sampling": cfg.sampling,
+        "counts": counts,
+        "converged_fraction": frac,
+        "converged_fraction_wilson": (float(lo), float(hi)),
+        "n_eff": neff,
+        "nonfinite_indices": idx[cls == NONFINITE][:max_list].tolist(),
+        "diverged_indices": idx[cls == DIVERGED][:max_list].tolist(),
+        "bad_set": int(np.asarray(d["bad_set"]).sum()),
+        "t_conv_median": float(np.median(tc[conv])) if conv.any() else float("nan"),
+        "t_conv_p95": float(np.percentile(tc[conv], 95)) if conv.any() else float("nan"),
+        "regions": reg,
+        "psi1": cfg.psi1 if psi1 is None else psi1,
+    }
+    t = getattr(result, "timing", None) or {}
+    if t.get("run_s"):
+        out["samples_per_s"] = t["samples"] / t["run_s"]
+        out["vehicle_steps_per_s"] = t["samples"] * cfg.n_steps / t["run_s"]
+    return out
+
+
+def summary_table(result, psi1=None) -> str:
+    """The printed summary: class counts, converged fraction (Wilson 95%), per-region
+    certified counts and outcomes, the converged fraction outside each region, rates."""
+    s = summarize(result, psi1=psi1)
+    lines = []
+    lines.append(
+        f"basin study: mode={s['mode']}  N={s['n']}  t_final={s['t_final']:g} s  dt={s['dt']:g} s  "
+        f"{s['dtype']}  sampling={s['sampling']}"
+    )
+    c = s["counts"]
+    lines.append(
+        "  classes: " + "  ".join(f"{k}={v}" for k, v in c.items()) + f"  (bad set Psi(0)~2: {s['bad_set']})"
+    )
+    lo, hi = s["converged_fraction_wilson"]
+    w = " (Haar-weighted)" if s["sampling"] == "stratified" else ""
+    lines.append(f"  converged fraction{w}: {s['converged_fraction']:.4f}  [95% Wilson {lo:.4f}, {hi:.4f}]")
+    if not math.isnan(s["t_conv_median"]):
+        lines.append(f"  convergence time: median {s['t_conv_median']:.3f} s, 95th percentile {s['t_conv_p95']:.3f} s")
+    if s["nonfinite_indices"]:
+        lines.append(f"  non-finite sample indices (replay): {s['nonfinite_indices']}")
+    hdr = f"  {'region':<12} {'certified':>9} {'mass':>7} {'conv':>7} {'not-yet':>7} {'div/nan':>7} {'outside':>8} {'conv.frac.outside':>18}"
+    lines.append(f"  certified regions (psi1 = {s['psi1']:g}; initial-condition tests only, gain conditions not checked):")
+    lines.append(hdr)
+    for name, r in s["regions"].items():
+        lo, hi = r["converged_fraction_outside_wilson"]
+        fo = r["converged_fraction_outside"]
+        fo_s = "   -" if math.isnan(fo) else f"{fo:.4f} [{lo:.3f},{hi:.3f}]"
+        lines.append(
+            f"  {name:<12} {r['certified']:>9d} {r['certified_mass']:>7.4f} {r['certified_converged']:>7d} "
+            f"{r['certified_not_converged']:>7d} {r['n_certified_diverged_or_nonfinite']:>7d} {r['outside']:>8d} {fo_s:>18}"
+        )
+        if r["n_certified_diverged_or_nonfinite"]:
+            lines.append(
+                f"    !! {r['n_certified_diverged_or_nonfinite']} certified samples diverged or went non-finite: a bug or a "
+                f"finding; replay indices {r['certified_failing_indices']}"
+            )
+        elif r["certified_not_converged"]:
+            lines.append(
+                f"    certified but not yet converged at t_final (horizon/tolerance, not a violation): indices "
+                f"{r['certified_failing_indices']}"
+            )
+    if "samples_per_s" in s:
+        lines.append(f"  rate: {s['samples_per_s']:.1f} samples/s = {s['vehicle_steps_per_s']:.3g} vehicle-steps/s")
+    return "\n".join(lines)

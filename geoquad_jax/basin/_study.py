@@ -1,0 +1,545 @@
+"""Basin-of-attraction study: configuration, the compiled summary rollout, classification.
+
+One sample is simulated by scanning :func:`geoquad_jax.make_step` (eqs. 2-5 closed with the
+controller of the study's mode: eq. 11, eqs. 19-20 or eqs. 38-39) and keeping only a
+per-sample summary carry, never the trajectory:
+
+* ``last_bad``: the last step index n (t = n dt, n = 0..n_steps) at which some tracked
+  error was above its tolerance; the sample has converged iff the errors are under
+  tolerance at t_final and it then converged at ``(last_bad + 1) dt`` (first time after
+  which every tracked error stays under tolerance to the end);
+* max and final error norms (Psi, ||e_Omega||, ||e_x||, ||e_v||);
+* ``diverged`` (||Omega|| or a tracked ||e_x||, ||e_v|| beyond a blow-up threshold) and
+  ``nonfinite`` (a NaN/Inf in the control or the next state).  Either freezes the sample:
+  its state is held, so a NaN never propagates into the statistics;
+* the OR of the controller's flags (FLAG_*).
+
+Tracked errors: attitude mode Psi and ||e_Omega|| (and the altitude error ex3, ev3 when
+the thrust law tracks altitude, eq. 15); position mode Psi, ||e_Omega||, ||e_x||, ||e_v||;
+velocity mode Psi, ||e_Omega||, ||e_v||.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._commands import MODE_NAMES, AttitudeCommand, Constant, VelocityCommand
+from .._maneuver import Maneuver, as_maneuver
+from .._simulate import make_step
+from .._types import Gains, QuadParams, State, _pytree
+from .._validate import validate_gains, validate_params, validate_time
+from . import _sampling
+
+__all__ = [
+    "BasinConfig",
+    "MODES",
+    "CONVERGED",
+    "NOT_CONVERGED",
+    "DIVERGED",
+    "NONFINITE",
+    "CLASS_NAMES",
+    "BAD_SET_TOL",
+    "Summary",
+    "StepErrors",
+    "summary_init",
+    "summary_update",
+    "summarize_errors",
+    "classify",
+    "default_command",
+]
+
+MODES = ("attitude", "position", "velocity")
+CONVERGED, NOT_CONVERGED, DIVERGED, NONFINITE = 0, 1, 2, 3
+CLASS_NAMES = ("converged", "not converged", "diverged", "non-finite")
+BAD_SET_TOL = 1e-6  # |Psi(0) - 2| below this: started in the measure-zero bad set (R(0) = Rc(0) exp(pi hat v))
+
+
+def _pos(name, v, allow_zero=False):
+    try:
+        v = float(v)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a number, got {v!r}") from err
+    ok = math.isfinite(v) and (v >= 0 if allow_zero else v > 0)
+    if not ok:
+        raise ValueError(f"{name} must be finite and {'>= 0' if allow_zero else '> 0'}, got {v}")
+    return v
+
+
+def _vec3(name, v):
+    a = np.asarray(v, float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
+    return tuple(float(t) for t in a)
+
+
+def _fn_label(fn):
+    if isinstance(fn, Constant):
+        return list(fn.value)
+    mod = getattr(fn, "__module__", "?")
+    return f"{mod}.{getattr(fn, '__qualname__', repr(fn))}"
+
+
+def describe_command(m) -> list:
+    """A JSON-able description of a maneuver (values of constants, names of callables)."""
+    m = as_maneuver(m)
+    out = []
+    for seg in m.segments:
+        c = seg.command
+        d = {"t_start": seg.t_start, "mode": MODE_NAMES[c.mode]}
+        for name in ("xd", "vd", "Rd", "b1d", "x3d"):
+            if hasattr(c, name) and getattr(c, name) is not None:
+                d[name] = _fn_label(getattr(c, name))
+        if hasattr(c, "thrust"):
+            d["thrust"] = dataclasses.asdict(c.thrust)
+        if getattr(c, "heading_tol", None) is not None:
+            d["heading_tol"] = c.heading_tol
+        if getattr(c, "params", None) is not None:
+            d["params"] = jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), c.params)
+        out.append(d)
+    return out
+
+
+def default_command(mode: str) -> Maneuver:
+    """The study's default command: R_d = I with hover thrust (attitude), hover at the
+    origin with b1d = e1 (position), v_d = 0 with b1d = e1 (velocity)."""
+    from .._maneuver import Segment
+
+    if mode == "attitude":
+        return _DefaultCommand([Segment(0.0, AttitudeCommand(Rd=np.eye(3), thrust="hover"))], name="attitude R_d = I")
+    if mode == "position":
+        from ..maneuvers import hover
+
+        return _DefaultCommand(hover().segments, name="hover at origin")
+    if mode == "velocity":
+        return _DefaultCommand([Segment(0.0, VelocityCommand(vd=(0.0, 0.0, 0.0)))], name="v_d = 0")
+    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+
+
+class _DefaultCommand(Maneuver):
+    """Marks the study's default command (equal configs then share one compilation)."""
+
+
+jax.tree_util.register_pytree_node(_DefaultCommand, lambda m: m._flatten(), _DefaultCommand._unflatten)
+
+
+@dataclass(frozen=True, eq=False)
+class BasinConfig:
+    """Everything that determines a basin study's results (not how it is cut into chunks).
+
+    mode: "attitude" | "position" | "velocity".  n_samples > 0, seed (int).
+    t_final, dt: horizon and step (t_final a whole number of steps); integrator: a key of
+    ``geoquad_jax.INTEGRATORS``.
+    sampling: "haar" | "stratified" (n_strata angle strata, Haar-reweighted; see _sampling).
+    omega_max: ||Omega(0)|| uniform on [0, omega_max]; or omega_magnitudes: a grid cycled over
+    samples.  x_center/x_radius, v_center/v_radius: x(0), v(0) = center + radius * (point in unit ball).
+    psi_tol, omega_tol, x_tol, v_tol: convergence tolerances on Psi, ||e_Omega||, ||e_x||, ||e_v|| (> 0).
+    omega_div, x_div, v_div: blow-up thresholds on ||Omega||, ||e_x||, ||e_v|| (> 0).
+    motor_limit: clip each rotor thrust to [0, motor_limit] through eq. (1) (None: no limit).
+    psi1: the psi1 of Props. 3 and 6 (eqs. 26/33, 45/49), in (0, 1).
+    params, gains: QuadParams / Gains (None: the paper's, Section 7, mass-scaled gains).
+    command: a command or Maneuver of the study's mode (None: :func:`default_command`).
+    dtype: "float32" (throughput) or "float64" (needs jax_enable_x64).
+    """
+
+    mode: str = "attitude"
+    n_samples: int = 2048
+    seed: int = 0
+    t_final: float = 4.0
+    dt: float = 2e-3
+    integrator: str = "rk4"
+    sampling: str = "haar"
+    n_strata: int = 36
+    omega_max: float = 20.0
+    omega_magnitudes: tuple | None = None
+    x_center: tuple = (0.0, 0.0, 0.0)
+    x_radius: float = 0.0
+    v_center: tuple = (0.0, 0.0, 0.0)
+    v_radius: float = 0.0
+    psi_tol: float = 1e-4
+    omega_tol: float = 1e-2
+    x_tol: float = 1e-2
+    v_tol: float = 1e-2
+    omega_div: float = 1e3
+    x_div: float = 1e4
+    v_div: float = 1e3
+    motor_limit: float | None = None
+    psi1: float = 0.9
+    params: Any = None
+    gains: Any = None
+    command: Any = None
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        from .._integrators import INTEGRATORS
+
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if isinstance(self.n_samples, bool) or not isinstance(self.n_samples, (int, np.integer)) or self.n_samples <= 0:
+            raise ValueError(f"n_samples must be a positive integer, got {self.n_samples!r}")
+        if self.n_samples >= 2**31 - 2**20:
+            raise ValueError(f"n_samples must be below 2**31 - 2**20 (int32 sample indices), got {self.n_samples}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed!r}")
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        set_("n_samples", int(self.n_samples))
+        set_("seed", int(self.seed))
+        set_("dt", _pos("dt", self.dt))
+        set_("t_final", _pos("t_final", self.t_final))
+        validate_time(self.dt, self.t_final)
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {self.integrator!r}")
+        for name in ("psi_tol", "omega_tol", "x_tol", "v_tol", "omega_div", "x_div", "v_div"):
+            set_(name, _pos(name, getattr(self, name)))
+        set_("omega_max", _pos("omega_max", self.omega_max, allow_zero=True))
+        set_("x_radius", _pos("x_radius", self.x_radius, allow_zero=True))
+        set_("v_radius", _pos("v_radius", self.v_radius, allow_zero=True))
+        set_("x_center", _vec3("x_center", self.x_center))
+        set_("v_center", _vec3("v_center", self.v_center))
+        if self.omega_magnitudes is not None:
+            try:
+                mags = tuple(float(w) for w in np.atleast_1d(np.asarray(self.omega_magnitudes, float)))
+            except (TypeError, ValueError) as err:
+                raise TypeError(f"omega_magnitudes must be a sequence of numbers, got {self.omega_magnitudes!r}") from err
+            set_("omega_magnitudes", mags)
+        _sampling._check_sampling_args(
+            self.sampling, self.n_strata, self.omega_max, self.omega_magnitudes, self.x_radius, self.v_radius
+        )
+        if self.motor_limit is not None:
+            set_("motor_limit", _pos("motor_limit", self.motor_limit))
+        try:
+            psi1 = float(self.psi1)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"psi1 must be a number, got {self.psi1!r}") from err
+        if not 0.0 < psi1 < 1.0:
+            raise ValueError(f"psi1 (Props. 3 and 6) must be in (0, 1), got {psi1}")
+        set_("psi1", psi1)
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        # keep host copies (numpy float64) so the config is independent of the jax dtype setting
+        host = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+        with jax.enable_x64(True):
+            p = host(QuadParams.paper(np.float64) if self.params is None else self.params)
+            validate_params(p)
+            k = host(Gains.paper(p, dtype=np.float64) if self.gains is None else self.gains)
+            validate_gains(k)
+        set_("params", p)
+        set_("gains", k)
+        object.__setattr__(self, "_user_command", self.command is not None and not isinstance(self.command, _DefaultCommand))
+        m = default_command(self.mode) if self.command is None else as_maneuver(self.command)
+        modes = {MODE_NAMES[c.mode] for c in m.commands}
+        if modes != {self.mode}:
+            raise ValueError(f"the command's flight modes {sorted(modes)} do not match the study mode {self.mode!r}")
+        set_("command", m)
+
+    # ----------------------------------------------------------------------------------
+    @property
+    def n_steps(self) -> int:
+        return validate_time(self.dt, self.t_final)
+
+    @property
+    def jnp_dtype(self):
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
+
+    @property
+    def lam_max(self) -> float:
+        return float(np.linalg.eigvalsh(np.asarray(self.params.J, np.float64)).max())
+
+    @property
+    def kR(self):
+        return np.asarray(self.gains.kR, np.float64)
+
+    @property
+    def tracks(self) -> tuple[bool, bool]:
+        """(tracks e_x, tracks e_v) for the study's mode."""
+        if self.mode == "position":
+            return True, True
+        if self.mode == "velocity":
+            return False, True
+        alt = any(c.thrust.needs_altitude for c in self.command.commands)
+        return alt, alt
+
+    def sampling_kwargs(self) -> dict:
+        return dict(
+            dtype=self.jnp_dtype,
+            sampling=self.sampling,
+            n_strata=self.n_strata,
+            omega_max=self.omega_max,
+            omega_magnitudes=self.omega_magnitudes,
+            x_center=self.x_center,
+            x_radius=self.x_radius,
+            v_center=self.v_center,
+            v_radius=self.v_radius,
+        )
+
+    def replace(self, **kw) -> "BasinConfig":
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        """A JSON-able dict (params, gains as lists; the command described, see describe_command)."""
+        d = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("params", "gains"):
+                v = {k: np.asarray(getattr(v, k)).tolist() for k in (fl.name for fl in dataclasses.fields(v))}
+            elif f.name == "command":
+                v = describe_command(v)
+            elif isinstance(v, tuple):
+                v = list(v)
+            d[f.name] = v
+        return d
+
+    def key(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict, command=None) -> "BasinConfig":
+        """Rebuild from :meth:`to_dict` output.  A default command is rebuilt; any other must be
+        passed as ``command`` (callables cannot be stored), else the default is used and
+        ``key()`` will differ from the stored one."""
+        d = dict(d)
+        d.pop("command", None)
+        d["params"] = QuadParams(**{k: np.asarray(v) for k, v in d["params"].items()})
+        d["gains"] = Gains(**{k: np.asarray(v) for k, v in d["gains"].items()})
+        for k in ("x_center", "v_center", "omega_magnitudes"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d, command=command)
+
+    def __repr__(self):
+        skip = ("params", "gains", "command")
+        body = ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self) if f.name not in skip)
+        return f"BasinConfig({body})"
+
+
+# --------------------------------------------------------------------------------------
+# the summary carry
+@_pytree
+class StepErrors:
+    """Tracked quantities at one time sample: Psi, ||e_Omega||, ||e_x||, ||e_v||, ||Omega||,
+    whether everything (control and next state) is finite, and the controller flags."""
+
+    psi: Any
+    eomega: Any
+    ex: Any
+    ev: Any
+    omega: Any
+    finite: Any
+    flags: Any
+
+
+@_pytree
+class Summary:
+    """Per-sample summary carried through the scan (see the module docstring)."""
+
+    last_bad: Any
+    max_psi: Any
+    max_eomega: Any
+    max_ex: Any
+    max_ev: Any
+    diverged: Any
+    nonfinite: Any
+    stop_step: Any
+    flags: Any
+
+    @property
+    def frozen(self):
+        return self.diverged | self.nonfinite
+
+
+def summary_init(dtype) -> Summary:
+    z = jnp.zeros((), dtype)
+    return Summary(
+        last_bad=jnp.asarray(-1, jnp.int32),
+        max_psi=z,
+        max_eomega=z,
+        max_ex=z,
+        max_ev=z,
+        diverged=jnp.asarray(False),
+        nonfinite=jnp.asarray(False),
+        stop_step=jnp.asarray(-1, jnp.int32),
+        flags=jnp.asarray(0, jnp.int32),
+    )
+
+
+def summary_update(s: Summary, e: StepErrors, n, tol, div, tracks) -> Summary:
+    """Fold the errors at step ``n`` into the summary.
+
+    tol = (psi_tol, omega_tol, x_tol, v_tol);  div = (omega_div, x_div, v_div);
+    tracks = (tracks e_x, tracks e_v) (static booleans).  A frozen sample (diverged or
+    non-finite earlier) is left unchanged.
+    """
+    psi_tol, omega_tol, x_tol, v_tol = tol
+    omega_div, x_div, v_div = div
+    tx, tv = tracks
+    active = ~s.frozen
+    fin = e.finite & jnp.isfinite(e.psi) & jnp.isfinite(e.eomega) & jnp.isfinite(e.ex) & jnp.isfinite(e.ev)
+    fin = fin & jnp.isfinite(e.omega)
+    above = (e.psi > psi_tol) | (e.eomega > omega_tol)
+    blow = e.omega > omega_div
+    if tx:
+        above = above | (e.ex > x_tol)
+        blow = blow | (e.ex > x_div)
+    if tv:
+        above = above | (e.ev > v_tol)
+        blow = blow | (e.ev > v_div)
+    ok = active & fin
+    nonfin_now = active & ~fin
+    div_now = ok & blow
+    upd = lambda old, new: jnp.where(ok, jnp.maximum(old, new), old)  # noqa: E731
+    n = jnp.asarray(n, jnp.int32)
+    return Summary(
+        last_bad=jnp.where(active & (above | ~fin), n, s.last_bad),
+        max_psi=upd(s.max_psi, e.psi),
+        max_eomega=upd(s.max_eomega, e.eomega),
+        max_ex=upd(s.max_ex, e.ex),
+        max_ev=upd(s.max_ev, e.ev),
+        diverged=s.diverged | div_now,
+        nonfinite=s.nonfinite | nonfin_now,
+        stop_step=jnp.where(nonfin_now | div_now, n, s.stop_step),
+        flags=s.flags | jnp.where(active, e.flags, 0).astype(jnp.int32),
+    )
+
+
+def _tol(cfg):
+    return (cfg.psi_tol, cfg.omega_tol, cfg.x_tol, cfg.v_tol), (cfg.omega_div, cfg.x_div, cfg.v_div)
+
+
+def summarize_errors(errors: StepErrors, config: BasinConfig) -> Summary:
+    """Run the study's summary over a given error sequence (leading axis = time sample
+    n = 0..n_steps; a hand-made trajectory).  The same update the study scans."""
+    tol, div = _tol(config)
+    tracks = config.tracks
+    n = errors.psi.shape[0]
+
+    def body(s, xs):
+        e, i = xs
+        return summary_update(s, e, i, tol, div, tracks), None
+
+    s, _ = jax.lax.scan(body, summary_init(jnp.asarray(errors.psi).dtype), (errors, jnp.arange(n, dtype=jnp.int32)))
+    return s
+
+
+def classify(summary: dict | Summary, n_final: int, dt: float | None = None):
+    """Class per sample from its summary: CONVERGED (0), NOT_CONVERGED (1), DIVERGED (2),
+    NONFINITE (3); non-finite takes precedence over diverged over the rest.
+
+    ``n_final`` is the index of the last time sample (n_steps).  With ``dt``, also returns
+    the convergence time ``(last_bad + 1) dt`` (NaN unless converged).
+    """
+    get = (lambda k: np.asarray(summary[k])) if isinstance(summary, dict) else (lambda k: np.asarray(getattr(summary, k)))
+    last_bad = get("last_bad")
+    cls = np.where(last_bad < n_final, CONVERGED, NOT_CONVERGED)
+    cls = np.where(get("diverged"), DIVERGED, cls)
+    cls = np.where(get("nonfinite"), NONFINITE, cls).astype(np.int8)
+    if dt is None:
+        return cls
+    t_conv = np.where(cls == CONVERGED, (last_bad + 1) * float(dt), np.nan)
+    return cls, t_conv
+
+
+# --------------------------------------------------------------------------------------
+def _finite_tree(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    ok = jnp.asarray(True)
+    for a in leaves:
+        ok = ok & jnp.all(jnp.isfinite(a))
+    return ok
+
+
+def _errors(out, s, finite) -> StepErrors:
+    nrm = lambda a: jnp.sqrt(jnp.sum(a * a))  # noqa: E731
+    return StepErrors(
+        psi=out.Psi,
+        eomega=nrm(out.eOmega),
+        ex=nrm(out.ex),
+        ev=nrm(out.ev),
+        omega=nrm(s.omega),
+        finite=finite,
+        flags=out.flags,
+    )
+
+
+def make_sample_fn(config: BasinConfig):
+    """``fn(index, params, gains) -> dict`` of per-sample results (single sample; vmap it).
+
+    Samples the initial condition of global ``index`` and scans ``make_step`` over
+    ``n_steps`` with the summary carry.
+    """
+    cfg = config
+    dtype = cfg.jnp_dtype
+    man = cfg.command
+    step = make_step(man, cfg.dt, cfg.integrator, cfg.motor_limit)
+    n_steps = cfg.n_steps
+    tol, div = _tol(cfg)
+    tracks = cfg.tracks
+    skw = cfg.sampling_kwargs()
+    seed = cfg.seed
+
+    def fn(index, p, k):
+        key = jax.random.key(seed)
+        ic = _sampling.sample_one(key, index, **skw)
+        s0 = ic.state
+        t0 = jnp.zeros((), dtype)
+        out0 = man.control(s0, t0, man.segment_index(jnp.asarray(0, jnp.int32), cfg.dt), p, k)
+
+        def body(carry, n):
+            s, summ = carry
+            s_next, out, _, _ = step(s, n, p, k)
+            finite = _finite_tree((out.f, out.M, out.Psi, out.eOmega, out.ex, out.ev)) & _finite_tree(s_next)
+            summ = summary_update(summ, _errors(out, s, finite), n, tol, div, tracks)
+            frz = summ.frozen
+            s = jax.tree_util.tree_map(lambda a, b: jnp.where(frz, a, b), s, s_next)
+            return (s, summ), None
+
+        (sN, summ), _ = jax.lax.scan(body, (s0, summary_init(dtype)), jnp.arange(n_steps, dtype=jnp.int32))
+        nN = jnp.asarray(n_steps, jnp.int32)
+        tN = jnp.asarray(n_steps, dtype) * jnp.asarray(cfg.dt, dtype)
+        outN = man.control(sN, tN, man.segment_index(nN - 1, cfg.dt), p, k)
+        eN = _errors(outN, sN, _finite_tree((outN.f, outN.M, outN.Psi, outN.eOmega, outN.ex, outN.ev)))
+        summ = summary_update(summ, eN, nN, tol, div, tracks)
+        nrm = lambda a: jnp.sqrt(jnp.sum(a * a))  # noqa: E731
+        return dict(
+            index=ic.index,
+            theta0=ic.theta,
+            axis0=ic.axis,
+            omega0=ic.omega_norm,
+            weight=ic.weight,
+            stratum=ic.stratum,
+            x0=s0.x,
+            v0=s0.v,
+            psi0=out0.Psi,
+            eomega0=nrm(out0.eOmega),
+            ex0=nrm(out0.ex),
+            ev0=nrm(out0.ev),
+            flags0=out0.flags,
+            last_bad=summ.last_bad,
+            max_psi=summ.max_psi,
+            max_eomega=summ.max_eomega,
+            max_ex=summ.max_ex,
+            max_ev=summ.max_ev,
+            final_psi=eN.psi,
+            final_eomega=eN.eomega,
+            final_ex=eN.ex,
+            final_ev=eN.ev,
+            final_omega=eN.omega,
+            diverged=summ.diverged,
+            nonfinite=summ.nonfinite,
+            stop_step=summ.stop_step,
+            flags=summ.flags,
+        )
+
+    return fn
+
+
+def cast_params(cfg: BasinConfig):
+    dt = cfg.jnp_dtype
+    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), t)  # noqa: E731
+    return cast(cfg.params), cast(cfg.gains)

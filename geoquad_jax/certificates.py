@@ -1,0 +1,488 @@
+"""Stability certificates: the sufficient conditions of Propositions 1, 3 and 6, as functions.
+
+Proposition 3 (position mode, eqs. 26-33, with the repairs of READING-NOTES.md):
+
+    Psi(R(0), Rc(0)) < psi1 < 1,          alpha = sqrt(psi1 (2 - psi1)),
+    e_vmax = max(||e_v(0)||, B / (kv (1 - alpha))),
+    W1  = [[c1 kx / m, -c1 kv (1 + alpha) / (2m)], [-c1 kv (1 + alpha) / (2m), kv (1 - alpha) - c1]]   (27)
+    W12 = [[kx e_vmax + c1 B / m, 0], [B, 0]]                                                           (28)
+    W2  = [[c2 kR / lmax(J), -c2 kO / (2 lmin(J))], [-c2 kO / (2 lmin(J)), kO - c2]]                   (29)
+    c1 < min(kv (1 - alpha), 4 m kx kv (1 - alpha) / (kv^2 (1 + alpha)^2 + 4 m kx), sqrt(kx m))       (30)
+    c2 < min(kO, 4 kO kR lmin(J)^2 / (kO^2 lmax(J) + 4 kR lmin(J)^2), sqrt(kR lmin(J)))               (31)
+    lmin(W2) > 4 ||W12||^2 / lmin(W1)                                                                   (32)
+    ||e_Omega(0)||^2 < (2 / lmax(J)) kR (psi1 - Psi(R(0), Rc(0)))                                       (33)
+
+with B the bound of eq. (25), ||-m g e3 + m xd''|| < B.  The **margin** is
+``lmin(W2) - 4 ||W12||^2 / lmin(W1)`` at the best admissible (c1, c2); the gains are certified
+when it is positive.
+
+How the best (c1, c2) is found.  The margin separates: lmin(W2) depends on c2 only and
+4||W12||^2/lmin(W1) on c1 only.  W2 is affine in c2, so lmin(W2) is concave in c2; ||W12||^2 is
+a convex quadratic in c1 and lmin(W1) is concave in c1, so their ratio is quasi-convex where
+lmin(W1) > 0.  Each is therefore unimodal on its interval, and a coarse grid followed by
+golden-section search on c = s c_max, s in (0, 1), finds the optimum to machine precision.
+The optimal fractions s* are held fixed (``stop_gradient``) and the margin is re-evaluated at
+c = s* c_max(gains): by the envelope theorem that is the exact gradient of the maximal margin
+with respect to the gains wherever the maximum is differentiable.  Everything is jnp, so the
+certificate can be jitted, vmapped over gains and differentiated (float32 and float64).
+
+Proposition 6 (velocity mode, eqs. 45-49): the margin is ``max_c2 lmin(W2) - 4 B^2 / (kv (1 - alpha))``
+with c2 bounded by (47) (= (31)) and B the bound of eq. (44) on ||-m g e3 + m vd'||.
+
+Proposition 1 (attitude mode, eqs. 12-13): region ``Psi(R(0), Rd(0)) < 2`` and
+``||e_Omega(0)||^2 < (2 / lmax(J)) kR (2 - Psi(R(0), Rd(0)))``.
+
+The propositions are proven for scalar gains.  For per-axis (length-3) gains this module uses
+the minimum over the axes of each of kx, kv, kR, kOmega: a heuristic evaluation, not a proof
+(the conditions are not monotone in every gain, e.g. kx enters W12 with a positive sign).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._types import Gains, QuadParams, _pytree
+
+__all__ = [
+    "Certificate",
+    "prop3_certificate",
+    "prop6_certificate",
+    "prop3_margin",
+    "prop6_margin",
+    "prop1_bound",
+    "prop1_contains",
+    "prop3_region_bound",
+    "prop3_region_contains",
+    "required_B",
+    "default_B",
+    "scalar_gains",
+    "certify_scale",
+    "moment_demand",
+    "C1_TERMS",
+    "C2_TERMS",
+]
+
+Array = Any
+
+C1_TERMS = ("kv(1-alpha)", "4 m kx kv(1-alpha)/(kv^2(1+alpha)^2+4 m kx)", "sqrt(kx m)")
+C2_TERMS = ("kOmega", "4 kOmega kR lmin(J)^2/(kOmega^2 lmax(J)+4 kR lmin(J)^2)", "sqrt(kR lmin(J))")
+
+_GRID = 128  # coarse grid before golden-section refinement
+_GOLDEN_ITERS = 60
+_S_LO, _S_HI = 1e-6, 1.0 - 1e-6  # the open intervals (0, c_max) of (30)-(31)
+_AT_BOUND = 1e-3  # s* above 1 - this: the c bound of (30)/(31) is active
+
+
+@_pytree
+class Certificate:
+    """The result of :func:`prop3_certificate` / :func:`prop6_certificate` (a pytree of arrays).
+
+    margin: lmin(W2) - 4||W12||^2/lmin(W1) (Prop. 3) or lmin(W2) - 4B^2/(kv(1-alpha)) (Prop. 6),
+    maximized over the admissible c1, c2;  c1, c2: the maximizers (c1 is NaN for Prop. 6);
+    c1_max, c2_max: the right sides of (30), (31);  lam_W1, lam_W2: lmin of W1, W2 there;
+    W12_norm: ||W12|| (spectral; for Prop. 6, B);  penalty: the subtracted term;
+    alpha, ev_max: as in Prop. 3;  c1_code, c2_code: 0 if the optimum is interior, else 1 + the
+    index of the active term of (30) / (31) (see :data:`C1_TERMS`, :data:`C2_TERMS`); c1_code = -1
+    marks a Proposition 6 certificate.
+    """
+
+    margin: Array
+    c1: Array
+    c2: Array
+    c1_max: Array
+    c2_max: Array
+    lam_W1: Array
+    lam_W2: Array
+    W12_norm: Array
+    penalty: Array
+    alpha: Array
+    ev_max: Array
+    c1_code: Array
+    c2_code: Array
+
+    @property
+    def certified(self) -> bool:
+        """margin > 0 (a single certificate; for a batch use ``cert.margin > 0``)."""
+        return bool(np.asarray(self.margin) > 0)
+
+    @property
+    def binding(self) -> str:
+        """Which condition limits the margin (single certificate)."""
+        parts = []
+        c1c, c2c = int(np.asarray(self.c1_code)), int(np.asarray(self.c2_code))
+        prop6 = c1c < 0
+        if c1c > 0:
+            parts.append(f"(30) c1 < {C1_TERMS[c1c - 1]}")
+        if c2c > 0:
+            parts.append(f"({'47' if prop6 else '31'}) c2 < {C2_TERMS[c2c - 1]}")
+        if not parts:
+            parts.append("(48) margin (interior optimum in c2)" if prop6 else "(32) margin (interior optimum in c1, c2)")
+        return "; ".join(parts)
+
+    def summary(self) -> dict:
+        d = {k: float(np.asarray(getattr(self, k))) for k in (
+            "margin", "c1", "c2", "c1_max", "c2_max", "lam_W1", "lam_W2", "W12_norm", "penalty", "alpha", "ev_max")}
+        d["certified"] = self.certified
+        d["binding"] = self.binding
+        return d
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _lmin2(a, b, c):
+    """Smallest eigenvalue of the symmetric 2x2 [[a, b], [b, c]] (closed form)."""
+    return 0.5 * (a + c) - jnp.sqrt(0.25 * (a - c) ** 2 + b**2)
+
+
+def _spec2(a, b, c, d):
+    """Spectral norm of the 2x2 [[a, b], [c, d]] (closed form, sqrt of lmax of M^T M)."""
+    T = a**2 + b**2 + c**2 + d**2
+    D = a * d - b * c
+    disc = jnp.maximum(T**2 - 4.0 * D**2, 0.0)
+    return jnp.sqrt(0.5 * (T + jnp.sqrt(disc)))
+
+
+def scalar_gains(k: Gains):
+    """(kx, kv, kR, kOmega) as scalars: per-axis gains are reduced to their minimum over axes
+    (a heuristic; the propositions assume scalar gains)."""
+    return tuple(jnp.min(jnp.asarray(getattr(k, f))) for f in ("kx", "kv", "kR", "kOmega"))
+
+
+def _dtype(*xs):
+    """Float dtype of the inputs (Python scalars are weak: float32 arrays keep float32)."""
+    dt = jnp.result_type(*xs)
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
+
+
+def _J_eigs(J):
+    ev = jnp.linalg.eigvalsh(0.5 * (J + jnp.swapaxes(J, -1, -2)))
+    return ev[..., 0], ev[..., -1]
+
+
+def _alpha(psi1):
+    return jnp.sqrt(psi1 * (2.0 - psi1))
+
+
+def _check_inputs(psi1, B):
+    for name, v, lo, hi in (("psi1", psi1, 0.0, 1.0),):
+        if not isinstance(v, jax.core.Tracer):
+            a = np.asarray(v)
+            if not np.all((a > lo) & (a < hi)):
+                raise ValueError(f"{name} must lie in (0, 1) (Prop. 3/6: Psi(R(0), Rc(0)) < psi1 < 1), got {a}")
+    if not isinstance(B, jax.core.Tracer):
+        a = np.asarray(B)
+        if not np.all(a > 0):
+            raise ValueError(f"B must be > 0 (eq. 25: ||-m g e3 + m xd''|| < B), got {a}")
+
+
+def _argopt_unimodal(fun, sign, dtype):
+    """s* in [_S_LO, _S_HI] maximizing sign*fun(s) (fun unimodal): grid, then golden section.
+
+    Non-finite values count as -inf (for sign*fun)."""
+
+    def val(s):
+        v = sign * fun(s)
+        return jnp.where(jnp.isfinite(v), v, -jnp.inf)
+
+    grid = jnp.linspace(_S_LO, _S_HI, _GRID, dtype=dtype)
+    vals = jax.vmap(val)(grid)
+    i = jnp.argmax(vals)
+    lo = grid[jnp.maximum(i - 1, 0)]
+    hi = grid[jnp.minimum(i + 1, _GRID - 1)]
+    r = (math.sqrt(5.0) - 1.0) / 2.0
+
+    def body(_, st):
+        a, b = st
+        x1 = b - r * (b - a)
+        x2 = a + r * (b - a)
+        left = val(x1) >= val(x2)
+        return jnp.where(left, a, x1), jnp.where(left, x2, b)
+
+    a, b = jax.lax.fori_loop(0, _GOLDEN_ITERS, body, (lo, hi))
+    s = 0.5 * (a + b)
+    # keep the grid point if it is better (e.g. optimum at the interval end)
+    s = jnp.where(val(s) >= vals[i], s, grid[i])
+    return jax.lax.stop_gradient(s)
+
+
+def _c_bounds(kx, kv, kR, kO, m, lmin, lmax, alpha):
+    t1 = jnp.stack(
+        [kv * (1 - alpha), 4 * m * kx * kv * (1 - alpha) / (kv**2 * (1 + alpha) ** 2 + 4 * m * kx), jnp.sqrt(kx * m)]
+    )
+    t2 = jnp.stack([kO, 4 * kO * kR * lmin**2 / (kO**2 * lmax + 4 * kR * lmin**2), jnp.sqrt(kR * lmin)])
+    return t1, t2
+
+
+def _W1_lmin(c1, kx, kv, m, alpha):
+    off = -c1 * kv * (1 + alpha) / (2 * m)
+    return _lmin2(c1 * kx / m, off, kv * (1 - alpha) - c1)  # (27)
+
+
+def _W12_norm(c1, kx, m, B, ev_max):
+    z = jnp.zeros_like(c1)
+    return _spec2(kx * ev_max + c1 * B / m, z, B + z, z)  # (28)
+
+
+def _W2_lmin(c2, kR, kO, lmin, lmax):
+    off = -c2 * kO / (2 * lmin)
+    return _lmin2(c2 * kR / lmax, off, kO - c2)  # (29)
+
+
+def _penalty1(c1, kx, kv, m, B, alpha, ev_max):
+    lw1 = _W1_lmin(c1, kx, kv, m, alpha)
+    n12 = _W12_norm(c1, kx, m, B, ev_max)
+    pen = 4 * n12**2 / lw1
+    return jnp.where(lw1 > 0, pen, jnp.inf), lw1, n12
+
+
+def _code(s, terms):
+    at = s > 1.0 - _AT_BOUND
+    return jnp.where(at, 1 + jnp.argmin(terms), 0).astype(jnp.int32)
+
+
+def _cert_c2(kR, kO, lmin, lmax, c2max):
+    s2 = _argopt_unimodal(lambda s: _W2_lmin(s * c2max, kR, kO, lmin, lmax), +1.0, c2max.dtype)
+    c2 = s2 * c2max
+    return s2, c2, _W2_lmin(c2, kR, kO, lmin, lmax)
+
+
+def prop3_margin(kx, kv, kR, kO, m, J, psi1, B, ev0_norm=0.0) -> Certificate:
+    """Proposition 3 on scalar arrays (the jnp core of :func:`prop3_certificate`; jit/vmap/grad-able)."""
+    dtype = _dtype(kx, kv, kR, kO, m, J)
+    kx, kv, kR, kO, m, psi1, B, ev0_norm = (jnp.asarray(a, dtype) for a in (kx, kv, kR, kO, m, psi1, B, ev0_norm))
+    J = jnp.asarray(J, dtype)
+    lmin, lmax = _J_eigs(J)
+    alpha = _alpha(psi1)
+    ev_max = jnp.maximum(ev0_norm, B / (kv * (1 - alpha)))
+    t1, t2 = _c_bounds(kx, kv, kR, kO, m, lmin, lmax, alpha)
+    c1max, c2max = jnp.min(t1), jnp.min(t2)
+    s1 = _argopt_unimodal(lambda s: _penalty1(s * c1max, kx, kv, m, B, alpha, ev_max)[0], -1.0, dtype)
+    c1 = s1 * c1max
+    pen, lw1, n12 = _penalty1(c1, kx, kv, m, B, alpha, ev_max)
+    s2, c2, lw2 = _cert_c2(kR, kO, lmin, lmax, c2max)
+    return Certificate(
+        margin=lw2 - pen,  # (32)
+        c1=c1,
+        c2=c2,
+        c1_max=c1max,
+        c2_max=c2max,
+        lam_W1=lw1,
+        lam_W2=lw2,
+        W12_norm=n12,
+        penalty=pen,
+        alpha=alpha,
+        ev_max=ev_max,
+        c1_code=_code(s1, t1),
+        c2_code=_code(s2, t2),
+    )
+
+
+def prop6_margin(kv, kR, kO, m, J, psi1, B) -> Certificate:
+    """Proposition 6 on scalar arrays: margin = max_c2 lmin(W2) - 4 B^2 / (kv (1 - alpha)), eq. (48)."""
+    dtype = _dtype(kv, kR, kO, m, J)
+    kv, kR, kO, m, psi1, B = (jnp.asarray(a, dtype) for a in (kv, kR, kO, m, psi1, B))
+    J = jnp.asarray(J, dtype)
+    lmin, lmax = _J_eigs(J)
+    alpha = _alpha(psi1)
+    t2 = jnp.stack([kO, 4 * kO * kR * lmin**2 / (kO**2 * lmax + 4 * kR * lmin**2), jnp.sqrt(kR * lmin)])  # (47)
+    c2max = jnp.min(t2)
+    s2, c2, lw2 = _cert_c2(kR, kO, lmin, lmax, c2max)
+    pen = 4 * B**2 / (kv * (1 - alpha))  # (48)
+    nan = jnp.full((), jnp.nan, dtype)
+    return Certificate(
+        margin=lw2 - pen,
+        c1=nan,
+        c2=c2,
+        c1_max=nan,
+        c2_max=c2max,
+        lam_W1=nan,
+        lam_W2=lw2,
+        W12_norm=B,
+        penalty=pen,
+        alpha=alpha,
+        ev_max=nan,
+        c1_code=jnp.full((), -1, jnp.int32),
+        c2_code=_code(s2, t2),
+    )
+
+
+def _check_types(gains, params):
+    if not isinstance(gains, Gains):
+        raise TypeError(f"gains must be a geoquad_jax.Gains, got {type(gains).__name__}")
+    if not isinstance(params, QuadParams):
+        raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(params).__name__}")
+
+
+def prop3_certificate(gains: Gains, params: QuadParams, psi1=0.5, B=None, ev0_norm=0.0) -> Certificate:
+    """Proposition 3's certificate for ``gains`` (eqs. 26-33; see the module docstring).
+
+    Args:
+      gains: :class:`Gains` (per-axis gains are reduced to their minimum over axes, a heuristic).
+      params: :class:`QuadParams` (uses m and J).
+      psi1: the level of eq. (26)/(33), Psi(R(0), Rc(0)) < psi1 < 1 (default 0.5, i.e. 60 deg).
+      B: the bound of eq. (25), ||-m g e3 + m xd''|| < B; default ``1.01 m g`` (hover).
+      ev0_norm: ||e_v(0)||.
+    Returns a :class:`Certificate`; ``margin > 0`` certifies.  Differentiable in the gains.
+    """
+    _check_types(gains, params)
+    B = 1.01 * params.m * params.g if B is None else B
+    _check_inputs(psi1, B)
+    kx, kv, kR, kO = scalar_gains(gains)
+    return prop3_margin(kx, kv, kR, kO, params.m, params.J, psi1, B, ev0_norm)
+
+
+def prop6_certificate(gains: Gains, params: QuadParams, psi1=0.5, B=None) -> Certificate:
+    """Proposition 6's certificate (velocity mode, eqs. 45-49); ``B`` bounds ||-m g e3 + m vd'|| (44)."""
+    _check_types(gains, params)
+    B = 1.01 * params.m * params.g if B is None else B
+    _check_inputs(psi1, B)
+    _, kv, kR, kO = scalar_gains(gains)
+    return prop6_margin(kv, kR, kO, params.m, params.J, psi1, B)
+
+
+# ------------------------------------------------------------------ regions of attraction
+
+
+def prop1_bound(kR, J, Psi0):
+    """Right side of eq. (13): ``(2 / lmax(J)) kR (2 - Psi(R(0), Rd(0)))``, the bound on ||e_Omega(0)||^2."""
+    _, lmax = _J_eigs(jnp.asarray(J))
+    return 2.0 / lmax * jnp.min(jnp.asarray(kR)) * (2.0 - Psi0)
+
+
+def prop1_contains(Psi0, eOmega0, kR, J):
+    """Initial errors inside Proposition 1's region: eq. (12) Psi0 < 2 and eq. (13)."""
+    eOmega0 = jnp.asarray(eOmega0)
+    n2 = jnp.sum(eOmega0**2, axis=-1)
+    return (Psi0 < 2.0) & (n2 < prop1_bound(kR, J, Psi0))
+
+
+def prop3_region_bound(kR, J, Psi0, psi1):
+    """Right side of eq. (33) (and (49)): ``(2 / lmax(J)) kR (psi1 - Psi(R(0), Rc(0)))``."""
+    _, lmax = _J_eigs(jnp.asarray(J))
+    return 2.0 / lmax * jnp.min(jnp.asarray(kR)) * (psi1 - Psi0)
+
+
+def prop3_region_contains(Psi0, eOmega0, kR, J, psi1):
+    """Initial errors inside Proposition 3's (or 6's) region: Psi0 < psi1 < 1 (26) and (33)."""
+    eOmega0 = jnp.asarray(eOmega0)
+    n2 = jnp.sum(eOmega0**2, axis=-1)
+    return (Psi0 < psi1) & (psi1 < 1.0) & (n2 < prop3_region_bound(kR, J, Psi0, psi1))
+
+
+# ------------------------------------------------------------------------------ B of (25)
+
+
+def required_B(command, params: QuadParams, t_final: float, dt: float = 1e-2):
+    """max over t in [0, t_final] (grid of step dt) of ||-m g e3 + m xd''(t)|| (eq. 25), or of
+    ||-m g e3 + m vd'(t)|| (eq. 44) for a velocity command.
+
+    ``command``: a PositionCommand, VelocityCommand or Maneuver (attitude segments are
+    skipped; each other segment is evaluated on its own time window).  Any B above this
+    value satisfies (25)/(44) on the horizon.
+    """
+    from ._commands import AttitudeCommand, PositionCommand, VelocityCommand
+    from ._maneuver import as_maneuver
+
+    man = as_maneuver(command)
+    starts = list(man.t_starts) + [float(t_final)]
+    best = 0.0
+    m, g = float(params.m), float(params.g)
+    for i, cmd in enumerate(man.commands):
+        if isinstance(cmd, AttitudeCommand):
+            continue
+        t0, t1 = starts[i], min(starts[i + 1], float(t_final))
+        if t1 < t0:
+            continue
+        ts = jnp.linspace(t0, t1, max(2, int(round((t1 - t0) / dt)) + 1))
+        if isinstance(cmd, PositionCommand):
+            acc = jax.vmap(lambda t: cmd.sample(t).xd_ddot)(ts)
+        elif isinstance(cmd, VelocityCommand):
+            acc = jax.vmap(lambda t: cmd.sample(t).vd_dot)(ts)
+        else:  # pragma: no cover
+            raise TypeError(type(cmd).__name__)
+        vec = m * np.asarray(acc, np.float64)
+        vec[:, 2] -= m * g
+        best = max(best, float(np.max(np.linalg.norm(vec, axis=1))))
+    return best
+
+
+def default_B(command, params: QuadParams, t_final: float, factor: float = 1.01, dt: float = 1e-2):
+    """``factor`` (default 1.01) times :func:`required_B`: a B that satisfies (25) strictly."""
+    if not factor > 1.0:
+        raise ValueError(f"factor must be > 1 so that (25) holds strictly, got {factor}")
+    return factor * required_B(command, params, t_final, dt)
+
+
+# ---------------------------------------------------------------- how large must gains be
+
+
+_SCALINGS = ("attitude", "bandwidth", "all")
+
+
+def _scaled(gains: Gains, lam: float, scaling: str) -> Gains:
+    if scaling == "attitude":  # kR, kOmega by a common factor
+        return Gains(gains.kx, gains.kv, gains.kR * lam, gains.kOmega * lam)
+    if scaling == "bandwidth":  # attitude loop lam times faster at the same damping ratio
+        return Gains(gains.kx, gains.kv, gains.kR * lam**2, gains.kOmega * lam)
+    if scaling == "all":
+        return Gains(gains.kx * lam, gains.kv * lam, gains.kR * lam, gains.kOmega * lam)
+    raise ValueError(f"scaling must be one of {_SCALINGS}, got {scaling!r}")
+
+
+def certify_scale(gains: Gains, params: QuadParams, psi1=0.5, B=None, ev0_norm=0.0, scaling="attitude",
+                  lam_max=1e12, iters=60, mode="position"):
+    """Smallest factor lam >= 1 such that the scaled gains are certified (bisection in log lam).
+
+    scaling: "attitude" (kR, kOmega times lam), "bandwidth" (kR times lam^2, kOmega times lam),
+    or "all" (every gain times lam).  Returns (lam, Certificate at lam), or (inf, None) if no
+    factor up to ``lam_max`` certifies.  The bracket is found by doubling, so the returned
+    lam is the first crossing found, to a relative precision of about 2^-iters of log range.
+    """
+    if mode not in ("position", "velocity"):
+        raise ValueError(f"mode must be 'position' (Prop. 3) or 'velocity' (Prop. 6), got {mode!r}")
+    fn = prop3_certificate if mode == "position" else prop6_certificate
+    kw = dict(psi1=psi1, B=B) if mode != "position" else dict(psi1=psi1, B=B, ev0_norm=ev0_norm)
+    _scaled(gains, 1.0, scaling)  # validates scaling
+    jitted = jax.jit(lambda lam: fn(_scaled(gains, lam, scaling), params, **kw).margin)
+    margin = lambda lam: float(jitted(lam))  # noqa: E731
+    if margin(1.0) > 0:
+        return 1.0, fn(gains, params, **kw)
+    lo, hi = 1.0, 2.0
+    while margin(hi) <= 0:
+        lo, hi = hi, hi * 2.0
+        if hi > lam_max:
+            return math.inf, None
+    for _ in range(iters):
+        mid = math.sqrt(lo * hi)
+        if margin(mid) > 0:
+            hi = mid
+        else:
+            lo = mid
+        if hi / lo < 1 + 1e-9:
+            break
+    return hi, fn(_scaled(gains, hi, scaling), params, **kw)
+
+
+def moment_demand(gains: Gains, params: QuadParams, psi1=0.5):
+    """What the attitude loop of eq. (20) commands at the edge of Prop. 3's region.
+
+    ||e_R|| = sqrt(Psi (2 - Psi)) <= alpha for Psi < psi1, so at zero angular-velocity error the
+    feedback moment reaches ``kR alpha``; (33) admits ||e_Omega(0)|| up to sqrt(2 kR psi1 / lmax(J))
+    (at Psi(0) = 0), where the damping term alone is ``kOmega`` times that.  Returns floats:
+    kR_eR = kR alpha [N m], kOmega_eOmega [N m], eOmega0_max [rad/s], and
+    rotor_thrust_difference = kR alpha / d [N], the difference of opposite rotor thrusts that a
+    moment kR alpha about b1 or b2 needs (eq. 1: M1 = d (f4 - f2)).
+    """
+    _, _, kR, kO = (float(a) for a in scalar_gains(gains))
+    a = float(_alpha(jnp.asarray(psi1)))
+    _, lmax = (float(v) for v in _J_eigs(jnp.asarray(params.J)))
+    eOm = math.sqrt(2.0 / lmax * kR * psi1)  # (33) at Psi(0) = 0
+    return {"kR_eR": kR * a, "kOmega_eOmega": kO * eOm, "eOmega0_max": eOm,
+            "rotor_thrust_difference": kR * a / float(params.d)}

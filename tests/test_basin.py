@@ -1,0 +1,434 @@
+"""Tests of geoquad_jax.basin (issue 3): sampling, classification, certified regions,
+the chunked/resumable/sharded runner, CLI and figures.
+
+Compiled study functions are cached by config and chunk size, so the tests share a few
+small configs (module-scoped fixtures) to keep compile time down.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import geoquad_jax as gq
+from geoquad_jax import basin
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ------------------------------------------------------------------------------------------
+# Kolmogorov-Smirnov, written here (no scipy)
+def ks_statistic(x, cdf):
+    x = np.sort(np.asarray(x, float))
+    n = len(x)
+    F = cdf(x)
+    i = np.arange(1, n + 1)
+    return float(max(np.max(i / n - F), np.max(F - (i - 1) / n)))
+
+
+def ks_pvalue(d, n):
+    """Asymptotic p-value, Kolmogorov distribution with Stephens' small-n correction."""
+    lam = (math.sqrt(n) + 0.12 + 0.11 / math.sqrt(n)) * d
+    if lam < 1e-3:
+        return 1.0
+    s = sum((-1) ** (k - 1) * math.exp(-2.0 * k * k * lam * lam) for k in range(1, 101))
+    return float(min(max(2.0 * s, 0.0), 1.0))
+
+
+def test_ks_helpers_reject_and_accept():
+    rng = np.random.default_rng(0)
+    u = rng.uniform(size=2000)
+    assert ks_pvalue(ks_statistic(u, lambda t: t), 2000) > 0.01
+    assert ks_pvalue(ks_statistic(u**1.2, lambda t: t), 2000) < 1e-4
+    # known value: D = 0.05, n = 400 -> lambda ~ 1.0 -> p ~ 0.27
+    assert abs(ks_pvalue(0.05, 400) - 0.27) < 0.01
+
+
+# ------------------------------------------------------------------------------------------
+# sampling
+N_SAMPLE = 4000
+
+
+@pytest.fixture(scope="module")
+def haar_ics():
+    cfg = basin.BasinConfig(mode="attitude", n_samples=N_SAMPLE, seed=3, omega_max=5.0, dtype="float64")
+    return cfg, basin.sample_initial_conditions(cfg)
+
+
+def test_haar_angle_distribution_ks(haar_ics):
+    _, ic = haar_ics
+    R = np.asarray(ic.state.R)
+    # angle from the matrix itself, not from the sampler's bookkeeping
+    th = np.asarray(jax.vmap(gq.so3.rotation_angle)(jnp.asarray(R)))
+    np.testing.assert_allclose(th, np.asarray(ic.theta), atol=1e-7)
+    cdf = lambda t: (t - np.sin(t)) / np.pi  # noqa: E731
+    d = ks_statistic(th, cdf)
+    assert ks_pvalue(d, len(th)) > 0.01, d
+    # the same test rejects a wrong law: theta uniform on [0, pi]
+    assert ks_pvalue(ks_statistic(th, lambda t: t / np.pi), len(th)) < 1e-6
+    # rotations, and deterministic per index
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+
+
+def test_haar_axis_uniform_on_sphere(haar_ics):
+    _, ic = haar_ics
+    axis = np.asarray(ic.axis)
+    R = np.asarray(ic.state.R)
+    np.testing.assert_allclose(np.linalg.norm(axis, axis=1), 1.0, atol=1e-9)
+    # the axis is R's fixed direction: R a = a (away from theta = 0)
+    sel = np.asarray(ic.theta) > 0.1
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R[sel], axis[sel]), axis[sel], atol=1e-9)
+    z = axis[:, 2]
+    assert ks_pvalue(ks_statistic(z, lambda t: (t + 1) / 2), len(z)) > 0.01
+    phi = np.mod(np.arctan2(axis[:, 1], axis[:, 0]), 2 * np.pi)
+    assert ks_pvalue(ks_statistic(phi, lambda t: t / (2 * np.pi)), len(phi)) > 0.01
+    # angular velocity: direction uniform, magnitude uniform on [0, omega_max]
+    w = np.asarray(ic.state.omega)
+    mag = np.linalg.norm(w, axis=1)
+    np.testing.assert_allclose(mag, np.asarray(ic.omega_norm), rtol=1e-9)
+    assert ks_pvalue(ks_statistic(mag, lambda t: t / 5.0), len(mag)) > 0.01
+    assert ks_pvalue(ks_statistic(w[:, 2] / mag, lambda t: (t + 1) / 2), len(mag)) > 0.01
+
+
+def test_sampling_deterministic_per_index(haar_ics):
+    cfg, ic = haar_ics
+    sub = basin.sample_initial_conditions(cfg, [7, 1234, 3999])
+    for a, b in zip(jax.tree_util.tree_leaves(sub), jax.tree_util.tree_leaves(ic)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[[7, 1234, 3999]])
+    other = basin.sample_initial_conditions(cfg.replace(seed=4), [7])
+    assert not np.allclose(np.asarray(other.state.R[0]), np.asarray(ic.state.R[7]))
+
+
+def test_stratified_sampling_and_haar_reweighting():
+    K = 12
+    cfg = basin.BasinConfig(mode="attitude", n_samples=6000, sampling="stratified", n_strata=K, dtype="float64",
+                            omega_magnitudes=(0.0, 3.0))
+    ic = basin.sample_initial_conditions(cfg)
+    th = np.asarray(ic.theta)
+    j = np.asarray(ic.stratum)
+    np.testing.assert_array_equal(j, np.arange(6000) % K)
+    assert np.all((th >= np.pi * j / K) & (th <= np.pi * (j + 1) / K))
+    assert ks_pvalue(ks_statistic(th, lambda t: t / np.pi), len(th)) > 0.01  # sampling density 1/pi
+    th_R = np.asarray(jax.vmap(gq.so3.rotation_angle)(ic.state.R))
+    np.testing.assert_allclose(th_R, th, atol=1e-7)
+    w = np.asarray(ic.weight)
+    np.testing.assert_allclose(w, 1 - np.cos(th))
+    # the Haar-weighted empirical CDF matches (theta - sin theta)/pi
+    for t in (0.5, 1.5, 2.5):
+        est = np.sum(w * (th <= t)) / np.sum(w)
+        assert abs(est - (t - np.sin(t)) / np.pi) < 0.02
+    # the omega grid is cycled per angle sweep
+    np.testing.assert_allclose(np.asarray(ic.omega_norm), np.where((np.arange(6000) // K) % 2, 3.0, 0.0))
+
+
+# ------------------------------------------------------------------------------------------
+# classification on hand-made error trajectories
+def _errs(psi, eom=None, ex=None, ev=None, omega=None, finite=None):
+    n = len(psi)
+    z = np.zeros(n)
+    return basin.StepErrors(
+        psi=jnp.asarray(psi, float),
+        eomega=jnp.asarray(z if eom is None else eom, float),
+        ex=jnp.asarray(z if ex is None else ex, float),
+        ev=jnp.asarray(z if ev is None else ev, float),
+        omega=jnp.asarray(z if omega is None else omega, float),
+        finite=jnp.asarray(np.ones(n, bool) if finite is None else finite),
+        flags=jnp.zeros(n, jnp.int32),
+    )
+
+
+def _cls(cfg, e):
+    s = basin.summarize_errors(e, cfg)
+    n_final = len(e.psi) - 1
+    cls, tc = basin.classify(s, n_final, cfg.dt)
+    return int(cls), float(tc), s
+
+
+def test_classify_hand_made_trajectories():
+    cfg = basin.BasinConfig(mode="position", n_samples=1, t_final=0.1, dt=0.01)  # 10 steps, 11 samples
+    t = np.arange(11) * 0.01
+    decay = np.exp(-100 * t)
+    # converged: every error under tolerance from sample 6 on (exp(-6) < 1e-2, psi^2 < 1e-4)
+    e = _errs(decay**2 * 0.5, eom=decay, ex=decay * 0.5, ev=decay * 0.5)
+    c, tc, s = _cls(cfg, e)
+    assert c == basin.CONVERGED
+    last = max(np.flatnonzero(decay > 1e-2).max(), np.flatnonzero(decay**2 * 0.5 > 1e-4).max())
+    assert tc == pytest.approx((last + 1) * 0.01)
+    assert float(s.max_eomega) == pytest.approx(1.0)
+    # an excursion above tolerance late: convergence time moves past it
+    ex = np.zeros(11)
+    ex[8] = 0.5
+    c2, tc2, _ = _cls(cfg, _errs(np.zeros(11), ex=ex))
+    assert c2 == basin.CONVERGED and tc2 == pytest.approx(0.09)
+    # a tracked error ev that is above tolerance at t_final: not yet converged
+    c3, tc3, _ = _cls(cfg, _errs(np.zeros(11), ev=np.full(11, 0.02)))
+    assert c3 == basin.NOT_CONVERGED and math.isnan(tc3)
+    # velocity mode does not track e_x: the same e_x excursion at the end does not count
+    cfg_v = cfg.replace(mode="velocity", command=None)
+    c4, _, _ = _cls(cfg_v, _errs(np.zeros(11), ex=np.full(11, 5.0)))
+    assert c4 == basin.CONVERGED
+    c4p, _, _ = _cls(cfg, _errs(np.zeros(11), ex=np.full(11, 5.0)))
+    assert c4p == basin.NOT_CONVERGED
+    # diverged: ||Omega|| beyond omega_div; the summary freezes there
+    om = np.concatenate([np.zeros(4), np.full(7, 2e3)])
+    eom = np.concatenate([np.zeros(4), [9.0], np.full(6, 100.0)])
+    c5, _, s5 = _cls(cfg, _errs(np.zeros(11), omega=om, eom=eom))
+    assert c5 == basin.DIVERGED and int(s5.stop_step) == 4 and float(s5.max_eomega) == 9.0
+    # e_x blow-up diverges in position mode
+    c6, _, _ = _cls(cfg, _errs(np.zeros(11), ex=np.full(11, 2e4)))
+    assert c6 == basin.DIVERGED
+    # non-finite: flagged, frozen, never propagated into the maxima, even if finite again later
+    psi = np.full(11, 0.0)
+    psi[5] = np.nan
+    fin = np.ones(11, bool)
+    fin[5] = False
+    c7, _, s7 = _cls(cfg, _errs(psi, finite=fin))
+    assert c7 == basin.NONFINITE and int(s7.stop_step) == 5 and np.isfinite(float(s7.max_psi))
+    # non-finite beats diverged
+    om2 = np.full(11, 2e3)
+    fin2 = np.ones(11, bool)
+    fin2[0] = False
+    assert _cls(cfg, _errs(np.zeros(11), omega=om2, finite=fin2))[0] == basin.NONFINITE
+
+
+def test_classify_dict_precedence():
+    summ = {
+        "last_bad": np.array([-1, 10, 3, 3]),
+        "diverged": np.array([False, False, True, True]),
+        "nonfinite": np.array([False, False, False, True]),
+    }
+    cls, tc = basin.classify(summ, 10, 0.5)
+    np.testing.assert_array_equal(cls, [basin.CONVERGED, basin.NOT_CONVERGED, basin.DIVERGED, basin.NONFINITE])
+    assert tc[0] == 0.0 and np.isnan(tc[1:]).all()
+
+
+def test_certified_region_formulas():
+    lam, kR = 0.1377, 8.81
+    c = 2 * kR / lam
+    psi = np.array([0.0, 0.5, 0.5, 1.5, 1.99, 2.0, 0.5])
+    w = np.sqrt(np.array([0.99 * c * 2, 0.99 * c * 1.5, 1.01 * c * 1.5, 0.99 * c * 0.5, 0.0, 0.0, 0.99 * c * 0.4]))
+    r1 = basin.certified_regions("attitude", psi, w, lam, kR, 0.9)["prop1"]
+    np.testing.assert_array_equal(r1, [True, True, False, True, True, False, True])
+    rp = basin.certified_regions("position", psi, w, lam, kR, 0.9)
+    np.testing.assert_array_equal(rp["prop3"], [False, False, False, False, False, False, True])
+    np.testing.assert_array_equal(rp["prop4"], [False, False, False, True, True, False, False])
+    rv = basin.certified_regions("velocity", psi, w, lam, kR, 0.9)
+    np.testing.assert_array_equal(rv["prop6"], rp["prop3"])
+    np.testing.assert_array_equal(rv["prop6|prop7"], rp["prop3"] | rp["prop4"])
+    # diagonal kR: the smallest entry (conservative)
+    r_diag = basin.certified_regions("attitude", psi, w, lam, np.array([kR, 2 * kR, 3 * kR]), 0.9)["prop1"]
+    np.testing.assert_array_equal(r_diag, r1)
+    assert basin.prop1_omega_bound(0.0, lam, kR) == pytest.approx(math.sqrt(2 * c))
+    with pytest.raises(ValueError, match="psi1"):
+        basin.certified_regions("position", psi, w, lam, kR, 1.0)
+
+
+# ------------------------------------------------------------------------------------------
+# every certified sample converges (Props. 1, 3/4, 6/7), per mode, in float32
+MODE_CASES = {
+    "attitude": dict(n_samples=160, t_final=3.0, dt=2e-3, omega_max=12.0),
+    "position": dict(n_samples=128, t_final=4.0, dt=2e-3, omega_max=6.0),
+    "velocity": dict(n_samples=128, t_final=4.0, dt=2e-3, omega_max=6.0),
+}
+
+
+@pytest.mark.parametrize("mode", list(MODE_CASES))
+def test_certified_samples_converge(mode):
+    cfg = basin.BasinConfig(mode=mode, seed=11, **MODE_CASES[mode])
+    res = basin.run_study(cfg, None, chunk_size=cfg.n_samples, progress=False)
+    d = res.data
+    assert res.n == cfg.n_samples
+    np.testing.assert_array_equal(d["index"], np.arange(cfg.n_samples))
+    s = res.summary()
+    regions = res.regions()
+    for name, inside in regions.items():
+        assert inside.sum() > 0, name
+        failing = d["index"][inside & (d["cls"] != basin.CONVERGED)]
+        assert failing.size == 0, f"{mode}: certified by {name} but not converged: {failing.tolist()}"
+        assert s["regions"][name]["certified_converged"] == int(inside.sum())
+    # Psi(0), eOmega(0) are the controller's at t = 0 on the initial state
+    i = 5
+    ic = basin.sample_initial_conditions(cfg, [i])
+    s0 = jax.tree_util.tree_map(lambda a: a[0], ic.state)
+    p, k = (jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), t) for t in (cfg.params, cfg.gains))
+    out0 = cfg.command.control(s0, jnp.float32(0.0), 0, p, k)
+    assert float(out0.Psi) == pytest.approx(float(d["psi0"][i]), abs=1e-5)
+    assert float(jnp.linalg.norm(out0.eOmega)) == pytest.approx(float(d["eomega0"][i]), rel=1e-4, abs=1e-5)
+    # converged samples end under tolerance; fractions are consistent
+    conv = d["cls"] == basin.CONVERGED
+    assert np.all(d["final_psi"][conv] <= cfg.psi_tol) and np.all(d["final_eomega"][conv] <= cfg.omega_tol)
+    assert np.all(d["t_conv"][conv] <= cfg.t_final)
+    assert s["converged_fraction"] == pytest.approx(conv[d["cls"] != basin.NONFINITE].mean())
+    assert "certified regions" in res.summary_table()
+
+
+# ------------------------------------------------------------------------------------------
+# runner: chunks, resume, devices, processes
+SMALL = dict(mode="attitude", n_samples=96, t_final=0.4, dt=2e-3, omega_max=20.0, seed=5)
+
+
+@pytest.fixture(scope="module")
+def small_cfg():
+    return basin.BasinConfig(**SMALL)
+
+
+@pytest.fixture(scope="module")
+def reference(small_cfg, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ref"))
+    res = basin.run_study(small_cfg, out, chunk_size=32, progress=False)
+    return out, res
+
+
+def _files(out):
+    names = sorted(f for f in os.listdir(out) if f.startswith("chunk_") or f.startswith("manifest"))
+    return {f: open(os.path.join(out, f), "rb").read() for f in names}
+
+
+def test_chunk_files_and_manifest(reference, small_cfg):
+    out, res = reference
+    files = _files(out)
+    assert sorted(files) == ["chunk_000000.npz", "chunk_000001.npz", "chunk_000002.npz", "manifest.json"]
+    m = json.loads(files["manifest.json"])
+    assert m["config"] == small_cfg.to_dict() and m["seed"] == 5 and m["chunk_size"] == 32
+    assert sorted(m["chunks"]) == ["0", "1", "2"] and m["versions"]["jax"] == jax.__version__
+    assert not [f for f in os.listdir(out) if f.endswith(".tmp")]
+    loaded = basin.load_study(out)
+    for k, v in res.data.items():
+        np.testing.assert_array_equal(loaded.data[k], v, err_msg=k)
+    assert loaded.config.key() == small_cfg.key()
+
+
+def test_resume_after_interruption_gives_identical_files(reference, small_cfg, tmp_path):
+    ref_out, _ = reference
+    out = str(tmp_path / "s")
+    part = basin.run_study(small_cfg, out, chunk_size=32, progress=False, max_chunks=1)  # "crash" after a chunk
+    assert part.n == 32 and sorted(json.load(open(os.path.join(out, "manifest.json")))["chunks"]) == ["0"]
+    # debris of a crash mid-write: a temporary file, and a chunk file without a manifest entry
+    open(os.path.join(out, ".chunk_000001.npz.123.tmp"), "wb").write(b"partial")
+    open(os.path.join(out, "chunk_000002.npz"), "wb").write(b"garbage")
+    with pytest.raises(ValueError, match="resume"):
+        basin.run_study(small_cfg, out, chunk_size=32, progress=False)
+    res = basin.run_study(small_cfg, out, chunk_size=32, progress=False, resume=True)
+    assert res.timing["chunks"] == 2  # chunk 0 was not recomputed
+    assert res.n == 96
+    os.unlink(os.path.join(out, ".chunk_000001.npz.123.tmp"))
+    assert _files(out) == _files(ref_out)
+    # nothing left to do: a second resume computes nothing and loses nothing
+    again = basin.run_study(small_cfg, out, chunk_size=32, progress=False, resume=True)
+    assert again.timing["chunks"] == 0 and again.n == 96
+    assert _files(out) == _files(ref_out)
+    # a changed config, or chunk size, in the same folder is refused
+    with pytest.raises(ValueError, match="different config.*psi_tol"):
+        basin.run_study(small_cfg.replace(psi_tol=1e-3), out, chunk_size=32, progress=False, resume=True)
+    with pytest.raises(ValueError, match="chunk_size"):
+        basin.run_study(small_cfg, out, chunk_size=48, progress=False, resume=True)
+
+
+def test_chunk_size_does_not_change_results(reference, small_cfg):
+    _, ref = reference
+    res = basin.run_study(small_cfg, None, chunk_size=48, progress=False)
+    for k, v in ref.data.items():
+        np.testing.assert_array_equal(res.data[k], v, err_msg=k)
+
+
+def test_process_partition(reference, small_cfg, tmp_path):
+    """Two processes' shares (chunks i % 2 == r) in one folder gather to the one-process study."""
+    _, ref = reference
+    out = str(tmp_path / "mp")
+    a = basin.run_study(small_cfg, out, chunk_size=32, progress=False, process_index=0, process_count=2)
+    assert a.n == 64  # chunks 0 and 2
+    with pytest.raises(ValueError, match="incomplete"):
+        basin.load_study(out)
+    basin.run_study(small_cfg, out, chunk_size=32, progress=False, process_index=1, process_count=2, resume=True)
+    got = basin.load_study(out)
+    for k, v in ref.data.items():
+        np.testing.assert_array_equal(got.data[k], v, err_msg=k)
+
+
+def test_two_host_devices_identical(reference, tmp_path):
+    """2 host devices (shard_map over the batch) in a subprocess write byte-identical files."""
+    ref_out, _ = reference
+    out = str(tmp_path / "dev2")
+    script = textwrap.dedent(
+        f"""
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        assert jax.local_device_count() == 2, jax.devices()
+        from geoquad_jax import basin
+        cfg = basin.BasinConfig(**{SMALL!r})
+        basin.run_study(cfg, {out!r}, chunk_size=32, progress=False)
+        """
+    )
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env["JAX_PLATFORMS"] = "cpu"
+    r = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _files(out) == _files(ref_out)
+
+
+# ------------------------------------------------------------------------------------------
+def test_cli_and_figures(reference, tmp_path, capsys):
+    from geoquad_jax import cli
+
+    _, ref = reference
+    out = str(tmp_path / "cli")
+    argv = ["basin", "--mode", "attitude", "--samples", "96", "--t-final", "0.4", "--dt", "2e-3", "--seed", "5",
+            "--chunk-size", "32", "--out", out, "--no-progress", "--omega-max", "20"]
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "certified regions" in text and "prop1" in text
+    for f in basin._plots.FIGURES:
+        p = os.path.join(out, f)
+        assert os.path.getsize(p) > 1000
+        assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    got = basin.load_study(out)
+    np.testing.assert_array_equal(got.data["cls"], ref.data["cls"])
+    # the same folder without --resume: refused with a clear message (exit code 2)
+    assert cli.main(argv) == 2
+    assert "resume" in capsys.readouterr().err
+    assert cli.main(argv + ["--resume", "--no-plots"]) == 0
+
+
+def test_bad_config_errors():
+    B = basin.BasinConfig
+    with pytest.raises(ValueError, match="n_samples"):
+        B(n_samples=0)
+    with pytest.raises(ValueError, match="mode"):
+        B(mode="acrobatic")
+    for name in ("psi_tol", "omega_tol", "x_tol", "v_tol", "omega_div"):
+        with pytest.raises(ValueError, match=name):
+            B(**{name: -1e-3})
+    with pytest.raises(ValueError, match="dt"):
+        B(dt=0.0)
+    with pytest.raises(ValueError, match="whole number"):
+        B(t_final=1.0, dt=0.003)
+    with pytest.raises(ValueError, match="psi1"):
+        B(psi1=1.5)
+    with pytest.raises(ValueError, match="sampling"):
+        B(sampling="sobol")
+    with pytest.raises(ValueError, match="omega_max"):
+        B(omega_max=-1.0)
+    with pytest.raises(ValueError, match="motor_limit"):
+        B(motor_limit=0.0)
+    with pytest.raises(ValueError, match="do not match"):
+        B(mode="attitude", command=gq.maneuvers.hover())
+    with pytest.raises(ValueError, match="dtype"):
+        B(dtype="float16")
+    with pytest.raises(TypeError, match="BasinConfig"):
+        basin.run_study({"mode": "attitude"})
+    with pytest.raises(ValueError, match="chunk_size"):
+        basin.run_study(B(n_samples=4), None, chunk_size=0)
+    with pytest.raises(ValueError, match="gains"):
+        B(gains=gq.Gains(kx=1.0, kv=1.0, kR=-1.0, kOmega=1.0))

@@ -1,0 +1,92 @@
+"""Integrators: RK4 order, SO(3) preservation of the Lie-group method, free rigid-body energy."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import geoquad_jax as gq
+from geoquad_jax import so3
+
+P = gq.QuadParams.paper()
+K = gq.Gains.paper(P)
+
+
+def _xd(t):
+    return jnp.stack([jnp.sin(t), jnp.cos(0.5 * t) - 1.0, -0.2 * t])
+
+
+CMD = gq.PositionCommand(xd=_xd)
+S0 = gq.State(x=jnp.asarray([0.2, -0.1, 0.1]), v=jnp.zeros(3), R=so3.exp(jnp.asarray([0.8, 0.3, -0.5])),
+              omega=jnp.asarray([0.3, 0.2, -0.4]))
+
+
+@functools.lru_cache(maxsize=None)
+def _final(integrator, dt, T=1.0):
+    tr = gq.simulate(S0, CMD, P, K, dt=dt, t_final=T, integrator=integrator, save_every=int(round(T / dt)))
+    return jax.tree_util.tree_map(lambda a: np.asarray(a[-1]), tr.state)
+
+
+def _err(a, b):
+    return np.sqrt(np.sum((a.x - b.x) ** 2) + np.sum((a.v - b.v) ** 2) + np.sum((a.R - b.R) ** 2) + np.sum((a.omega - b.omega) ** 2))
+
+
+def _slope(integrator):
+    ref = _final(integrator, 1 / 2560)
+    dts = [1 / 80, 1 / 160, 1 / 320]
+    errs = [_err(_final(integrator, dt), ref) for dt in dts]
+    return np.polyfit(np.log(dts), np.log(errs), 1)[0], errs
+
+
+def test_rk4_is_fourth_order():
+    slope, errs = _slope("rk4")
+    assert abs(slope - 4) < 0.3, (slope, errs)
+
+
+def test_rkmk4_agrees_with_rk4():
+    assert _err(_final("rkmk4", 1 / 2560), _final("rk4", 1 / 2560)) < 1e-10
+
+
+def _free_body(s, t):
+    """Free rigid body with gravity: f = 0, M = 0 (the controller output is unused)."""
+    return gq.dynamics(s, jnp.zeros(()), jnp.zeros(3), P), None
+
+
+@functools.partial(jax.jit, static_argnames=("method", "n"))
+def _run_free(s, dt, method, n):
+    step = gq.INTEGRATORS[method]
+
+    def body(s, i):
+        s2, _ = step(_free_body, s, i * dt, dt)
+        E = 0.5 * s2.omega @ (P.J @ s2.omega)
+        return s2, (so3.orthogonality_error(s2.R), E)
+
+    return jax.lax.scan(body, s, jnp.arange(n))
+
+
+FREE0 = gq.State(x=jnp.zeros(3), v=jnp.zeros(3), R=jnp.eye(3), omega=jnp.asarray([4.0, 0.05, 1.0]))
+
+
+def test_rkmk4_stays_on_so3_without_projection():
+    _, (orth, _) = _run_free(FREE0, 1e-3, "rkmk4", 100_000)
+    assert float(jnp.max(orth)) < 1e-12
+
+
+def test_free_rigid_body_energy():
+    E0 = 0.5 * FREE0.omega @ (P.J @ FREE0.omega)
+    drifts = []
+    for dt in (4e-3, 2e-3):
+        _, (_, E) = _run_free(FREE0, dt, "rk4", int(round(10 / dt)))
+        drifts.append(float(jnp.max(jnp.abs(E - E0)) / E0))
+    # RK4 does not conserve energy exactly, but its drift is tiny and shrinks as dt^4
+    assert drifts[0] < 1e-7
+    assert 8 < drifts[0] / drifts[1] < 40, drifts
+    # Lie-Euler (first order) drifts far more: the test would notice an integrator swap
+    _, (_, E1) = _run_free(FREE0, 2e-3, "euler", 5000)
+    assert float(jnp.max(jnp.abs(E1 - E0)) / E0) > 100 * drifts[1]
+
+
+def test_free_body_translation_is_free_fall():
+    sN, _ = _run_free(FREE0.replace(v=jnp.asarray([1.0, 0.0, 0.0])), 1e-3, "rkmk4", 1000)
+    np.testing.assert_allclose(sN.x, [1.0, 0.0, 0.5 * 9.81], rtol=1e-10)

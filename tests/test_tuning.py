@@ -1,0 +1,97 @@
+"""The tuner: loss gradients (forward vs finite differences vs reverse), finiteness from a
+near-180 deg attitude, loss decrease, certified mode stays certified.
+
+Short horizons and the Euler integrator keep compile time low; the identities tested do not
+depend on the integrator."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import geoquad_jax as gq
+from tuning import loss as L
+from tuning import optimize as O
+from tuning import scenarios as S
+
+DT = 2.5e-3
+INTEG = "euler"
+
+
+@pytest.fixture(scope="module")
+def task():
+    groups = [
+        S.circle_group((2.0,), t_final=0.25),
+        S.hover_group(fixed_angles=[179.0], t_final=0.25),  # near-180 deg initial attitude error
+    ]
+    f = L.make_task_loss(groups, DT, L.Weights(), integrator=INTEG)
+    data = L.task_data(groups, jnp.float64)
+    theta = L.gains_to_theta(gq.Gains.paper(), dtype=jnp.float64)
+    vg = jax.jit(L.make_value_and_grad(f, "forward"))
+    val, grad, aux = vg(theta, data)
+    return dict(groups=groups, f=f, data=data, theta=theta, val=val, grad=grad, aux=aux)
+
+
+def test_forward_gradient_matches_central_differences(task):
+    f, data, theta = task["f"], task["data"], task["theta"]
+    prim = jax.jit(lambda th: f(th, data)[0])
+    h = 1e-5
+    fd = np.array([(float(prim(theta.at[i].add(h))) - float(prim(theta.at[i].add(-h)))) / (2 * h) for i in range(4)])
+    g = np.asarray(task["grad"])
+    assert float(prim(theta)) == pytest.approx(float(task["val"]), rel=1e-12)
+    rel = np.abs(g - fd) / np.max(np.abs(fd))
+    assert np.all(rel < 1e-5), (g, fd, rel)
+
+
+def test_gradients_finite_from_near_180_degrees(task):
+    assert np.all(np.isfinite(np.asarray(task["grad"])))
+    assert np.all(np.isfinite(np.asarray(task["aux"]["hover"])))
+    # the 179 deg case contributes a nonzero attitude gradient: the gradient of the hover part alone
+    fh = L.make_task_loss(task["groups"][1:], DT, L.Weights(), integrator=INTEG)
+    g = jax.jit(jax.grad(lambda th: fh(th, task["data"][1:])[0]))(task["theta"])
+    assert np.all(np.isfinite(np.asarray(g))) and abs(float(g[2])) > 0
+
+
+def test_jacfwd_equals_jacrev(task):
+    fr = L.make_task_loss(task["groups"], DT, L.Weights(), remat=True, integrator=INTEG)
+    vr = jax.jit(L.make_value_and_grad(fr, "reverse"))
+    val, grad, _ = vr(task["theta"], task["data"])
+    assert float(val) == pytest.approx(float(task["val"]), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(task["grad"]), rtol=1e-9, atol=1e-12)
+
+
+def test_theta_gain_maps():
+    k = gq.Gains(jnp.array([1.0, 2.0, 3.0]), 4.0, 5.0, jnp.array([6.0, 7.0, 8.0]))
+    th = L.gains_to_theta(k, per_axis=True)
+    assert th.shape == (12,)
+    k2 = L.theta_to_gains(th)
+    np.testing.assert_allclose(np.asarray(k2.kOmega), [6.0, 7.0, 8.0], rtol=1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        L.theta_to_gains(jnp.zeros(5))
+    with pytest.raises(ValueError, match="per_axis"):
+        L.gains_to_theta(k)
+
+
+def test_tuner_lowers_loss(task):
+    # 8 Adam iterations on the short circle from DiffTune's starting gains (kx = 16, kv = 5.6):
+    # the training loss drops by at least 25 %
+    groups = [S.circle_group((2.0,), t_final=0.25)]
+    th0 = L.gains_to_theta(gq.Gains.paper(mass_scaled=False), dtype=jnp.float64)
+    cfg = O.TuneConfig(iterations=8, lr=0.2, warmup=1, integrator=INTEG, progress=False)
+    res = O.tune(th0, groups, None, cfg)
+    l0 = res.history["loss"][0]
+    assert res.train_loss < 0.75 * l0, (l0, res.train_loss)
+    assert np.all(np.isfinite(res.theta))
+
+
+def test_certified_mode_never_returns_negative_margin():
+    groups = [S.hover_group(fixed_angles=[30.0], t_final=0.05)]
+    th0 = L.gains_to_theta(gq.Gains.paper(), dtype=jnp.float64)
+    cfg = O.TuneConfig(iterations=4, lr=0.3, warmup=1, integrator=INTEG, progress=False, certified=True, psi1=0.05,
+                       dt=1e-4)
+    res = O.tune(th0, groups, None, cfg)
+    assert res.margin > 0
+    assert min(res.history["margin"]) > 0
+    assert res.config["start_scale"] > 1  # the paper's gains were moved into the certified set

@@ -1,0 +1,123 @@
+"""``geoquad tune``: tune the controller gains through rollouts.
+
+Examples::
+
+    geoquad tune --task circle --speed 2 --iterations 200 --out runs/circle2
+    geoquad tune --task difftune --per-axis --iterations 100 --out runs/difftune
+    geoquad tune --task hover --certified --out runs/hover_cert
+    geoquad tune --task circle --speed 2 --es --out runs/circle2_es   # also run the ES baseline
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+
+def add_parser(subparsers):
+    from geoquad_jax.cli import add_common
+
+    p = subparsers.add_parser("tune", help="tune kx, kv, kR, kOmega by gradients through rollouts",
+                              description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    from .scenarios import TASKS
+
+    p.add_argument("--task", choices=TASKS, default="circle")
+    p.add_argument("--speed", type=float, nargs="+", default=None, help="circle / figure-eight speed(s) [m/s]")
+    p.add_argument("--iterations", type=int, default=200)
+    p.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate on log-gains (default 0.05)")
+    p.add_argument("--certified", action="store_true", help="keep the Proposition 3 margin positive")
+    p.add_argument("--psi1", type=float, default=0.5, help="psi1 of Proposition 3 for --certified (default 0.5)")
+    p.add_argument("--per-axis", action="store_true", help="12 per-axis gains instead of 4 scalars")
+    p.add_argument("--mode", choices=("forward", "reverse"), default="forward", help="gradient mode (default forward)")
+    p.add_argument("--dt", type=float, default=2.5e-3)
+    p.add_argument("--t-final", type=float, default=None, help="override the task horizon [s]")
+    p.add_argument("--robust", type=float, default=0.0, help="draw m and J within +-this fraction (e.g. 0.2)")
+    p.add_argument("--hover-n", type=int, default=8, help="number of hover-recovery attitudes")
+    p.add_argument("--no-mass", action="store_true", help="start from kx = 16, kv = 5.6 (DiffTune) instead of 16 m, 5.6 m")
+    p.add_argument("--patience", type=int, default=10, help="early stopping: held-out evaluations without improvement")
+    p.add_argument("--es", action="store_true", help="also run the ES baseline at the same rollout budget")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-figures", action="store_true")
+    add_common(p, out_default="tune_out")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args):
+    import jax.numpy as jnp
+    import numpy as np
+
+    import geoquad_jax as gq
+
+    from . import figures
+    from .loss import Weights, gains_to_theta
+    from .optimize import TuneConfig, es_search, evaluate, tune
+    from .scenarios import make_task
+
+    if args.iterations < 1:
+        raise SystemExit("geoquad tune: --iterations must be >= 1")
+    if not (args.dt > 0 and math.isfinite(args.dt)):
+        raise SystemExit(f"geoquad tune: --dt must be > 0, got {args.dt}")
+    os.makedirs(args.out, exist_ok=True)
+    difftune = args.task == "difftune"
+    weights = Weights.difftune() if difftune else Weights()
+    mass_scaled = not (args.no_mass or difftune)
+    per_axis = args.per_axis
+    k0 = gq.Gains.paper(gq.QuadParams.paper(), mass_scaled=mass_scaled)
+    dtype = jnp.float64 if args.x64 else jnp.float32
+    theta0 = gains_to_theta(k0, per_axis=per_axis, dtype=dtype)
+    train = make_task(args.task, args.speed, robust=args.robust, seed=args.seed, split="train",
+                      hover_n=args.hover_n, t_final=args.t_final)
+    val = make_task(args.task, args.speed, robust=args.robust, seed=args.seed, split="val",
+                    hover_n=args.hover_n, t_final=args.t_final)
+    cfg = TuneConfig(iterations=args.iterations, lr=args.lr, grad_mode=args.mode, dt=args.dt,
+                     certified=args.certified, psi1=args.psi1, patience=args.patience, seed=args.seed)
+    print(f"geoquad tune: task {args.task}, {sum(g.size for g in train)} training rollouts of "
+          f"{', '.join(f'{g.t_final:g} s' for g in train)} at dt = {args.dt:g}, {theta0.shape[0]} log-gains, "
+          f"{args.mode}-mode gradients, {'certified' if args.certified else 'unconstrained'}, {dtype.__name__}")
+    l0, rmse0 = evaluate(theta0, train, args.dt, weights)
+    lv0, rmsev0 = evaluate(theta0, val, args.dt, weights)
+    res = tune(theta0, train, val, cfg, weights)
+    l1, rmse1 = evaluate(res.theta, train, args.dt, weights)
+    lv1, rmsev1 = evaluate(res.theta, val, args.dt, weights)
+    out = {
+        "task": args.task, "speeds": args.speed, "per_axis": per_axis, "certified": args.certified,
+        "grad_mode": args.mode, "dtype": dtype.__name__, "iterations_run": len(res.history["iter"]),
+        "wall_s": res.wall_s,
+        "initial": {"gains": {n: np.asarray(getattr(k0, n)).tolist() for n in ("kx", "kv", "kR", "kOmega")},
+                    "train_loss": l0, "val_loss": lv0, "train_rmse": rmse0, "val_rmse": rmsev0,
+                    "margin": res.history["margin"][0]},
+        "tuned": {"gains": res.gains, "train_loss": l1, "val_loss": lv1, "train_rmse": rmse1, "val_rmse": rmsev1,
+                  "margin": res.margin},
+        "labels": {"train": [lab for g in train for lab in g.labels], "val": [lab for g in val for lab in g.labels]},
+        "config": res.config, "history": res.history,
+    }
+    ratios = {k: (np.asarray(rmse0[k]) / np.asarray(rmse1[k])).tolist() for k in rmse0}
+    out["rmse_ratio_train"] = ratios
+    print(f"  loss: train {l0:.5g} -> {l1:.5g}, held-out {lv0:.5g} -> {lv1:.5g}  ({res.wall_s:.1f} s)")
+    print(f"  gains: {res.gains}")
+    print(f"  Prop. 3 margin (psi1 = {args.psi1:g}, B = {res.config['B']:.4g}): {res.history['margin'][0]:.4g} -> "
+          f"{res.margin:.4g}")
+    for k in rmse0:
+        print(f"  RMSE e_x [{k}] before {np.round(rmse0[k], 4).tolist()} after {np.round(rmse1[k], 4).tolist()} "
+              f"ratio {np.round(ratios[k], 3).tolist()}")
+    if args.es:
+        budget = res.history["rollouts"][-1]
+        t = time.time()
+        es = es_search(theta0, train, budget, dt=args.dt, weights=weights, seed=args.seed)
+        out["es"] = {"gains": es["gains"], "train_loss": es["loss"], "history": es["history"], "wall_s": time.time() - t,
+                     "budget_rollouts": budget}
+        print(f"  ES baseline at {budget} rollouts: best loss {es['loss']:.5g} ({time.time() - t:.1f} s)")
+    if not args.no_figures:
+        figures.plot_losses(res.history, os.path.join(args.out, "loss.png"), title=f"{args.task}")
+        figures.plot_gains(res.history, os.path.join(args.out, "gains.png"))
+        figures.plot_tracking(theta0, res.theta, val, args.dt, os.path.join(args.out, "tracking_heldout.png"))
+        if args.es:
+            figures.plot_grad_vs_es(res.history, out["es"]["history"], os.path.join(args.out, "grad_vs_es.png"))
+    path = os.path.join(args.out, "result.json")
+    with open(path, "w") as fh:
+        json.dump(out, fh, indent=1, default=lambda o: np.asarray(o).tolist())
+    print(f"  wrote {path}")
+    return 0

@@ -1,0 +1,156 @@
+"""Rollout losses over scenario groups, and their gradients in forward or reverse mode.
+
+The loss of one rollout is the time average over [0, T] (left Riemann sum on the step grid)
+
+    (1/T) int ( w_x ||e_x||^2 + w_psi Psi + w_omega ||e_Omega||^2 + w_u ((f - m g)^2 + ||M||^2) ) dt,
+
+accumulated inside a ``lax.scan`` over ``gq.make_step`` (no stored trajectory).  A task's loss
+is the weighted mean over its groups of the mean over each group's instances.
+
+Gains are parametrized by their logarithms (``theta``): 4 numbers (scalar gains) or 12
+(per-axis, kx[3], kv[3], kR[3], kOmega[3]).
+
+Gradients (``grad_mode``):
+  - ``"forward"``: ``jax.jvp`` with the P basis tangents batched by ``vmap`` (= ``jax.jacfwd``):
+    the scan carries the state and its P sensitivities, memory independent of the horizon
+    (DiffTune's sensitivity propagation).
+  - ``"reverse"``: ``jax.value_and_grad`` with ``jax.checkpoint`` on the scan body, so the
+    backward pass stores one carry per step and recomputes the step's internals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+import geoquad_jax as gq
+
+__all__ = ["Weights", "theta_to_gains", "gains_to_theta", "make_task_loss", "task_data", "make_value_and_grad", "GAIN_NAMES"]
+
+GAIN_NAMES = ("kx", "kv", "kR", "kOmega")
+_CAP = 1e6  # per-step integrand cap: a diverged rollout gives a large finite loss, not NaN
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Loss weights: position error, attitude error Psi, angular-velocity error, effort."""
+
+    x: float = 1.0
+    psi: float = 1.0
+    omega: float = 0.1
+    effort: float = 1e-4
+
+    @classmethod
+    def difftune(cls):
+        """DiffTune's loss: position error only."""
+        return cls(x=1.0, psi=0.0, omega=0.0, effort=0.0)
+
+
+def theta_to_gains(theta) -> gq.Gains:
+    """log-gains (4,) or (12,) -> Gains (scalar or per-axis)."""
+    k = jnp.exp(theta)
+    if theta.shape == (4,):
+        return gq.Gains(k[0], k[1], k[2], k[3])
+    if theta.shape == (12,):
+        return gq.Gains(k[0:3], k[3:6], k[6:9], k[9:12])
+    raise ValueError(f"theta must have shape (4,) (scalar gains) or (12,) (per-axis gains), got {theta.shape}")
+
+
+def gains_to_theta(k: gq.Gains, per_axis: bool = False, dtype=None):
+    vals = []
+    for n in GAIN_NAMES:
+        a = jnp.asarray(getattr(k, n), dtype if dtype is not None else jnp.result_type(float))
+        if per_axis:
+            a = jnp.broadcast_to(a, (3,))
+        elif a.shape != ():
+            raise ValueError(f"gains.{n} is per-axis {a.shape}; pass per_axis=True")
+        vals.append(jnp.log(jnp.atleast_1d(a)))
+    return jnp.concatenate(vals)
+
+
+def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
+    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, sum ||e_x||^2 / N)."""
+    n_steps = int(round(group.t_final / dt))
+    if abs(n_steps * dt - group.t_final) > 1e-9 * max(1.0, group.t_final):
+        raise ValueError(f"t_final = {group.t_final} is not a whole number of steps dt = {dt}")
+
+    def loss(theta, man, s0, p):
+        dtype = theta.dtype
+        k = theta_to_gains(theta)
+        k = jax.tree_util.tree_map(lambda a: a.astype(dtype), k)
+        s0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), s0)
+        p = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), p)
+        step = gq.make_step(man, dt, integrator)
+        mg = p.m * p.g
+
+        def body(carry, n):
+            s, acc, accx = carry
+            s2, out, _, _ = step(s, n, p, k)
+            ex2 = jnp.sum(out.ex**2)
+            val = (weights.x * ex2 + weights.psi * out.Psi + weights.omega * jnp.sum(out.eOmega**2)
+                   + weights.effort * ((out.f - mg) ** 2 + jnp.sum(out.M**2)))
+            ok = jnp.isfinite(val)
+            val = jnp.where(ok, jnp.minimum(val, _CAP), _CAP)
+            ex2 = jnp.where(jnp.isfinite(ex2), jnp.minimum(ex2, _CAP), _CAP)
+            return (s2, acc + val, accx + ex2), None
+
+        if remat:
+            body = jax.checkpoint(body)
+        z = jnp.zeros((), dtype)
+        (_, acc, accx), _ = jax.lax.scan(body, (s0, z, z), jnp.arange(n_steps, dtype=jnp.int32))
+        return acc / n_steps, accx / n_steps
+
+    return loss
+
+
+def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4"):
+    """``f(theta, data) -> (loss, aux)`` over a task; ``data`` = the groups' batched pytrees
+    (from :func:`task_data`), aux = {group name: per-instance mean ||e_x||^2}."""
+    fns = [_rollout_loss(g, dt, weights, remat, integrator) for g in groups]
+    ws = [float(g.weight) for g in groups]
+    names = [g.name for g in groups]
+    wsum = sum(ws)
+
+    def f(theta, data):
+        total = 0.0
+        aux = {}
+        for fn, w, name, (man, s0, p) in zip(fns, ws, names, data):
+            l, ex2 = jax.vmap(fn, in_axes=(None, 0, 0, 0))(theta, man, s0, p)
+            total = total + w * jnp.mean(l)
+            aux[name] = ex2
+        return total / wsum, aux
+
+    return f
+
+
+def task_data(groups, dtype=None):
+    """The batched (maneuver, s0, params) of each group, cast to ``dtype``."""
+    dtype = dtype if dtype is not None else jnp.result_type(float)
+    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+    return tuple((cast(g.maneuver), cast(g.s0), cast(g.params)) for g in groups)
+
+
+def make_value_and_grad(f, mode="forward"):
+    """``vg(theta, data) -> (loss, grad, aux)`` for ``f`` of :func:`make_task_loss` (not jitted).
+
+    mode "forward": vmapped ``jax.jvp`` over the basis tangents; "reverse": ``jax.value_and_grad``
+    (build ``f`` with ``remat=True`` for the checkpointed scan body)."""
+    if mode == "forward":
+
+        def vg(theta, data):
+            basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+            g = lambda th: f(th, data)  # noqa: E731
+            (val, aux), (tan, _) = jax.vmap(lambda v: jax.jvp(g, (theta,), (v,)), out_axes=((None, None), 0))(basis)
+            return val, tan, aux
+
+        return vg
+    if mode == "reverse":
+
+        def vg(theta, data):
+            (val, aux), grad = jax.value_and_grad(f, has_aux=True)(theta, data)
+            return val, grad, aux
+
+        return vg
+    raise ValueError(f"grad mode must be 'forward' or 'reverse', got {mode!r}")

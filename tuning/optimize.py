@@ -1,0 +1,261 @@
+"""The gain tuner: optax on log-gains through rollouts, a certified mode, and an ES baseline.
+
+``tune`` runs Adam (default; with a warm-up/cosine schedule and global-norm clipping) on the
+task loss of :mod:`tuning.loss`, evaluates a held-out validation task every ``eval_every``
+iterations, stops early after ``patience`` evaluations without improvement, and returns the
+best parameters by validation loss.
+
+Certified mode keeps Proposition 3's margin (``geoquad_jax.certificates``) positive: the start
+is moved into the certified set (all gains scaled by the factor that
+:func:`~geoquad_jax.certificates.certify_scale` finds, times 1.05, if it is not certified
+already), the objective adds a log barrier ``-mu log(margin / margin0)``, and any step whose
+margin is not positive is halved back toward the last certified point (up to 30 times, then
+rejected), so every iterate, and the returned set, is certified.
+
+``es_search`` is the gradient-free baseline: a (mu/mu_w, lambda) evolution strategy on the
+log-gains with a multiplicative step-size rule, counted in rollouts like the gradient tuner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import geoquad_jax as gq
+from geoquad_jax import certificates as cert
+
+from .loss import Weights, make_task_loss, make_value_and_grad, task_data, theta_to_gains
+from .scenarios import task_B
+
+__all__ = ["TuneConfig", "TuneResult", "tune", "es_search", "margin_of_theta", "evaluate"]
+
+
+@dataclass
+class TuneConfig:
+    iterations: int = 200
+    lr: float = 0.05
+    warmup: int = 5
+    clip: float = 1.0
+    grad_mode: str = "forward"
+    dt: float = 2.5e-3
+    integrator: str = "rk4"
+    eval_every: int = 5
+    patience: int = 10
+    certified: bool = False
+    psi1: float = 0.5
+    mu: float = 1e-2  # barrier weight (certified mode)
+    optimizer: str = "adam"  # "adam" | "sgd"
+    progress: bool = True
+    seed: int = 0
+
+
+@dataclass
+class TuneResult:
+    theta: np.ndarray
+    gains: dict
+    train_loss: float
+    val_loss: float
+    margin: float
+    history: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    config: dict = field(default_factory=dict)
+
+
+def gains_dict(theta) -> dict:
+    k = theta_to_gains(jnp.asarray(theta))
+    return {n: np.asarray(getattr(k, n)).tolist() for n in ("kx", "kv", "kR", "kOmega")}
+
+
+def margin_of_theta(theta, params, psi1, B, ev0):
+    """Proposition 3 margin of the log-gains ``theta`` (differentiable)."""
+    return cert.prop3_certificate(theta_to_gains(theta), params, psi1=psi1, B=B, ev0_norm=ev0).margin
+
+
+def _mean_params(groups):
+    p = groups[0].params
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[0], p)
+
+
+_EVAL_CACHE: dict = {}
+
+
+def evaluate(theta, groups, dt=2.5e-3, weights=Weights(), integrator="rk4"):
+    """Loss and per-instance RMSE of e_x over a task (jitted primal, compiled once per task)."""
+    if not groups:
+        return float("nan"), {}
+    theta = jnp.asarray(theta)
+    key = (tuple(id(g) for g in groups), dt, weights, integrator, str(theta.dtype), theta.shape)
+    if key not in _EVAL_CACHE:
+        f = make_task_loss(groups, dt, weights, integrator=integrator)
+        data = task_data(groups, theta.dtype)
+        _EVAL_CACHE[key] = (jax.jit(lambda th: f(th, data)), groups)  # keep groups alive: ids stay unique
+    val, aux = _EVAL_CACHE[key][0](theta)
+    return float(val), {k: np.sqrt(np.asarray(v)).tolist() for k, v in aux.items()}
+
+
+def _optimizer(cfg: TuneConfig):
+    sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, cfg.warmup), max(cfg.iterations, cfg.warmup + 1),
+                                               end_value=0.1 * cfg.lr)
+    base = optax.adam(sched) if cfg.optimizer == "adam" else optax.sgd(sched)
+    return optax.chain(optax.clip_by_global_norm(cfg.clip), base)
+
+
+def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), weights: Weights = Weights()):
+    """Tune log-gains ``theta0`` ((4,) or (12,)) on ``train_groups``; see the module docstring."""
+    theta0 = jnp.asarray(theta0)
+    if theta0.shape not in ((4,), (12,)):
+        raise ValueError(f"theta0 must have shape (4,) or (12,), got {theta0.shape}")
+    if cfg.grad_mode not in ("forward", "reverse"):
+        raise ValueError(f"grad_mode must be 'forward' or 'reverse', got {cfg.grad_mode!r}")
+    dtype = theta0.dtype
+    t_start = time.time()
+    f = make_task_loss(train_groups, cfg.dt, weights, remat=cfg.grad_mode == "reverse", integrator=cfg.integrator)
+    data = task_data(train_groups, dtype)
+    vg = jax.jit(make_value_and_grad(f, cfg.grad_mode))
+    val_groups = val_groups or []
+    if val_groups:
+        val_fn = lambda th: evaluate(th, val_groups, cfg.dt, weights, cfg.integrator)[0]  # noqa: E731
+    else:
+        val_fn = None
+
+    # certificate inputs (Prop. 3): B of eq. (25) and ||e_v(0)|| over the training task
+    params_nom = _mean_params(train_groups)
+    B = task_B(train_groups)
+    ev0 = max(g.ev0 for g in train_groups)
+    mfun = jax.jit(jax.value_and_grad(lambda th: margin_of_theta(th, params_nom, cfg.psi1, B, ev0)))
+
+    theta = theta0
+    margin0 = float(mfun(theta)[0])
+    start_scale = 1.0
+    if cfg.certified and margin0 <= 0:
+        lam, _ = cert.certify_scale(theta_to_gains(theta), params_nom, psi1=cfg.psi1, B=B, ev0_norm=ev0,
+                                    scaling="all")
+        if not math.isfinite(lam):
+            raise ValueError("no common scale of the gains up to 1e12 satisfies Proposition 3 for this task")
+        start_scale = 1.05 * lam
+        theta = theta + math.log(start_scale)
+        margin0 = float(mfun(theta)[0])
+    m_ref = max(abs(margin0), 1e-12)
+
+    opt = _optimizer(cfg)
+    state = opt.init(theta)
+    hist = {"iter": [], "loss": [], "val_iter": [], "val_loss": [], "theta": [], "margin": [], "rollouts": [],
+            "wall_s": []}
+    n_roll = sum(g.size for g in train_groups)
+    best = (math.inf, np.asarray(theta), math.inf)  # (val or train loss, theta, train loss)
+    bad_evals = 0
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(range(cfg.iterations), disable=not cfg.progress, desc="tune", dynamic_ncols=True)
+    except ImportError:  # pragma: no cover
+        bar = range(cfg.iterations)
+    for it in bar:
+        loss, grad, _ = vg(theta, data)
+        loss = float(loss)
+        m, mgrad = mfun(theta)
+        m = float(m)
+        hist["iter"].append(it)
+        hist["loss"].append(loss)
+        hist["theta"].append(np.asarray(theta).tolist())
+        hist["margin"].append(m)
+        hist["rollouts"].append((it + 1) * n_roll)
+        hist["wall_s"].append(time.time() - t_start)
+        if cfg.certified:
+            # log barrier on the margin, relative to its start value
+            grad = grad - cfg.mu * mgrad / max(m, 1e-30)
+        if not np.all(np.isfinite(np.asarray(grad))):
+            grad = jnp.zeros_like(grad)
+        if val_fn is not None and (it % cfg.eval_every == 0 or it == cfg.iterations - 1):
+            vl = float(val_fn(theta))
+            hist["val_iter"].append(it)
+            hist["val_loss"].append(vl)
+            score = vl
+        elif val_fn is None:
+            score = loss
+        else:
+            score = None
+        if score is not None:
+            if score < best[0] and (not cfg.certified or m > 0):
+                best = (score, np.asarray(theta), loss)
+                bad_evals = 0
+            elif val_fn is not None:
+                bad_evals += 1
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix(loss=f"{loss:.4g}", best=f"{best[0]:.4g}", margin=f"{m:.3g}")
+        if val_fn is not None and bad_evals >= cfg.patience:
+            break
+        updates, state = opt.update(grad, state, theta)
+        new = optax.apply_updates(theta, updates)
+        if cfg.certified:
+            step = new - theta
+            for _ in range(30):
+                if float(mfun(theta + step)[0]) > 0:
+                    break
+                step = 0.5 * step
+            else:
+                step = jnp.zeros_like(step)
+            new = theta + step
+        theta = new
+    theta_best = best[1]
+    tl, _ = evaluate(theta_best, train_groups, cfg.dt, weights, cfg.integrator)
+    vl = evaluate(theta_best, val_groups, cfg.dt, weights, cfg.integrator)[0] if val_groups else float("nan")
+    mb = float(mfun(jnp.asarray(theta_best))[0])
+    cfgd = dict(cfg.__dict__)
+    cfgd.update({"B": B, "ev0": ev0, "start_scale": start_scale, "weights": weights.__dict__})
+    return TuneResult(theta=theta_best, gains=gains_dict(theta_best), train_loss=tl, val_loss=vl, margin=mb,
+                      history=hist, wall_s=time.time() - t_start, config=cfgd)
+
+
+def es_search(theta0, train_groups, budget_rollouts, popsize=8, sigma0=0.3, dt=2.5e-3, weights=Weights(),
+              integrator="rk4", seed=0, progress=False):
+    """(mu/mu_w, lambda)-ES on log-gains within ``budget_rollouts`` simulated trajectories.
+
+    Each generation samples ``popsize`` candidates theta + sigma z (antithetic pairs), evaluates
+    them in one vmapped batch, moves the mean to the rank-weighted mean of the best half, and
+    multiplies sigma by 1.2 after a generation that improves the best loss, by 0.85 otherwise.
+    Returns dict(theta, loss, history={rollouts, best_loss, wall_s}).
+    """
+    theta0 = jnp.asarray(theta0)
+    f = make_task_loss(train_groups, dt, weights, integrator=integrator)
+    data = task_data(train_groups, theta0.dtype)
+    pop_f = jax.jit(jax.vmap(lambda th: f(th, data)[0]))
+    n_roll = sum(g.size for g in train_groups)
+    rng = np.random.default_rng(seed)
+    P = theta0.shape[0]
+    mu = popsize // 2
+    w = np.log(mu + 0.5) - np.log(np.arange(1, mu + 1))
+    w = w / w.sum()
+    mean = np.asarray(theta0, np.float64)
+    sigma = sigma0
+    t0 = time.time()
+    best_l = float(pop_f(jnp.asarray(np.tile(mean[None], (popsize, 1)), theta0.dtype))[0])
+    best_th = mean.copy()
+    used = n_roll
+    hist = {"rollouts": [used], "best_loss": [best_l], "wall_s": [time.time() - t0]}
+    while used + popsize * n_roll <= budget_rollouts:
+        z = rng.standard_normal((popsize // 2, P))
+        z = np.concatenate([z, -z])
+        cand = mean[None] + sigma * z
+        ls = np.asarray(pop_f(jnp.asarray(cand, theta0.dtype)), np.float64)
+        ls = np.where(np.isfinite(ls), ls, np.inf)
+        used += popsize * n_roll
+        order = np.argsort(ls)
+        mean = (w[:, None] * cand[order[:mu]]).sum(0)
+        if ls[order[0]] < best_l:
+            best_l, best_th = float(ls[order[0]]), cand[order[0]].copy()
+            sigma *= 1.2
+        else:
+            sigma *= 0.85
+        hist["rollouts"].append(used)
+        hist["best_loss"].append(best_l)
+        hist["wall_s"].append(time.time() - t0)
+        if progress:
+            print(f"es: rollouts {used}, best {best_l:.5g}, sigma {sigma:.3g}")
+    return {"theta": best_th, "loss": best_l, "history": hist, "gains": gains_dict(best_th)}
