@@ -34,7 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["soa_vmap", "Unsupported"]
+from ._integrators import INTEGRATORS
+from ._maneuver import as_maneuver
+from ._simulate import Trajectory, _finite_state, make_step
+from ._types import FLAG_NONFINITE, ControlOutput, Gains, QuadParams, State
+from ._types import _pytree as _pytree_dc
+from ._validate import input_flags, validate_gains, validate_params, validate_time
+
+__all__ = ["simulate_batch", "BatchFinal", "soa_vmap", "Unsupported", "COMPILER_OPTIONS"]
 
 
 class Unsupported(NotImplementedError):
@@ -364,22 +371,34 @@ def soa_vmap(fun, in_batched):
     return wrapped
 
 
-def _fanout(jaxpr):
-    uses = {}
-    for eqn in jaxpr.eqns:
-        for v in eqn.invars:
-            if not isinstance(v, jex.core.Literal):
-                uses[v] = uses.get(v, 0) + 1
-    for v in jaxpr.outvars:
-        if not isinstance(v, jex.core.Literal):
-            uses[v] = uses.get(v, 0) + 1
-    return uses
+def _live_eqns(jaxpr):
+    """Indices of the equations that an output depends on (dead-code elimination)."""
+    live = {v for v in jaxpr.outvars if not isinstance(v, jex.core.Literal)}
+    keep = []
+    for i in range(len(jaxpr.eqns) - 1, -1, -1):
+        eqn = jaxpr.eqns[i]
+        if eqn.effects or any((not isinstance(v, jex.core.DropVar)) and v in live for v in eqn.outvars):
+            keep.append(i)
+            live.update(v for v in eqn.invars if not isinstance(v, jex.core.Literal))
+    return keep[::-1]
 
 
 def _eval_barriered(jaxpr, consts, args, min_fanout, batch):
-    """Evaluate a flat jaxpr, materializing (optimization_barrier) every ``(B,)`` value
-    used by at least ``min_fanout`` equations, so XLA cannot duplicate it into each consumer."""
-    uses = _fanout(jaxpr)
+    """Evaluate a flat jaxpr (ops on ``(B,)`` arrays), wrapping every floating ``(B,)``
+    value that at least ``min_fanout`` equations use in ``lax.optimization_barrier``.
+
+    XLA:CPU otherwise duplicates cheap shared producers into each consumer fusion (the
+    compiled step did ~10x the written FLOPs); a barrier makes the value a fusion output,
+    computed once.  It only acts if XLA's ``cse_barrier_expander`` pass is disabled (see
+    :data:`COMPILER_OPTIONS`): by default XLA:CPU deletes barriers before fusion.
+    """
+    keep = _live_eqns(jaxpr)
+    eqns = [jaxpr.eqns[i] for i in keep]
+    uses = {}
+    for eqn in eqns:
+        for v in eqn.invars:
+            if not isinstance(v, jex.core.Literal):
+                uses[v] = uses.get(v, 0) + 1
     env = {}
 
     def read(v):
@@ -389,9 +408,10 @@ def _eval_barriered(jaxpr, consts, args, min_fanout, batch):
         env[v] = c
     for v, a in zip(jaxpr.invars, args):
         env[v] = a
-    for eqn in jaxpr.eqns:
+    for eqn in eqns:
         ins = [read(v) for v in eqn.invars]
-        if eqn.primitive.name == "cond":
+        name = eqn.primitive.name
+        if name == "cond":
             params = dict(eqn.params)
             params["branches"] = tuple(
                 jax.make_jaxpr(functools.partial(_closed_barriered, br, min_fanout, batch))(*ins[1:])
@@ -407,10 +427,11 @@ def _eval_barriered(jaxpr, consts, args, min_fanout, batch):
                 continue
             av = v.aval
             if (
-                uses.get(v, 0) >= min_fanout
+                min_fanout
+                and uses.get(v, 0) >= min_fanout
                 and getattr(av, "shape", None) == (batch,)
                 and jnp.issubdtype(av.dtype, jnp.floating)
-                and eqn.primitive.name not in ("slice", "squeeze", "reshape", "optimization_barrier")
+                and name not in ("slice", "squeeze", "reshape", "optimization_barrier", "broadcast_in_dim")
             ):
                 o = lax.optimization_barrier(o)
             env[v] = o
@@ -421,8 +442,9 @@ def _closed_barriered(closed, min_fanout, batch, *args):
     return _eval_barriered(closed.jaxpr, closed.consts, args, min_fanout, batch)
 
 
-def barriered(fun, min_fanout, batch):
-    """``fun`` re-emitted with shared ``(B,)`` intermediates materialized (see _eval_barriered)."""
+def barriered(fun, min_fanout: int, batch: int):
+    """``fun`` (already in ``(B,)``-component form) re-emitted with its shared intermediates
+    materialized once (see :func:`_eval_barriered`)."""
 
     def wrapped(*args):
         closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*args)
@@ -431,3 +453,336 @@ def barriered(fun, min_fanout, batch):
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), outs)
 
     return wrapped
+
+
+# ----------------------------------------------------------------------------------------
+# simulate_batch: the public batched entry point
+# ----------------------------------------------------------------------------------------
+
+#: XLA options of the batched executables: keep ``optimization_barrier`` through fusion
+#: (XLA:CPU's ``cse_barrier_expander`` removes them otherwise) and use the classic loop
+#: emitter (the new CPU fusion emitters compiled the large fusions of the step into code
+#: ~500x slower; benchmarks/NOTES.md).
+COMPILER_OPTIONS = {"xla_disable_hlo_passes": "cse_barrier_expander", "xla_cpu_use_fusion_emitters": False}
+
+#: Default vehicles per chunk (per device): the scan over time runs chunk by chunk so a
+#: chunk's state and intermediates stay in cache (benchmarks/NOTES.md).
+DEFAULT_CHUNK = 4096
+
+#: Materialize intermediates used at least this many times (see :func:`_eval_barriered`).
+DEFAULT_MIN_FANOUT = 2
+
+LAYOUTS = ("soa", "vmap")
+
+
+@_pytree_dc
+class BatchFinal:
+    """The end of a batch of rollouts (every leaf has the batch as its LAST axis).
+
+    state: State at ``t_final`` (x, v, omega ``(3, B)``, R ``(3, 3, B)``);
+    out: ControlOutput at ``t_final`` (f ``(B,)``, M ``(3, B)``, ...);
+    flags: ``(B,)`` int32, every flag raised at any step (as ``Trajectory.flags[-1]``).
+    """
+
+    state: State
+    out: ControlOutput
+    flags: object
+
+
+def _body(step):
+    """One step of ``simulate``'s scan for one vehicle: (s, flags) -> (s', flags', out, idx, mode)."""
+
+    def one(s, fl, n, p, k):
+        s_next, out, idx, mode = step(s, n, p, k)
+        bad = ~_finite_state(s)
+        fl = fl | out.flags | jnp.where(bad, FLAG_NONFINITE, 0).astype(jnp.int32)
+        return s_next, fl, out.replace(flags=fl), idx, mode
+
+    return one
+
+
+def _final_out(maneuver, dt, n_steps):
+    def fin(s, fl, p, k):
+        nN = jnp.asarray(n_steps, jnp.int32)
+        idx = maneuver.segment_index(nN - 1, dt)
+        t = jnp.asarray(n_steps, s.x.dtype) * jnp.asarray(dt, s.x.dtype)
+        out = maneuver.control(s, t, idx, p, k)
+        bad = ~_finite_state(s)
+        fl = fl | out.flags | jnp.where(bad, FLAG_NONFINITE, 0).astype(jnp.int32)
+        return out.replace(flags=fl), idx, maneuver.mode_at(idx)
+
+    return fin
+
+
+def _batched(fun, in_batched, layout, batch, min_fanout):
+    """Batch a single-vehicle ``fun`` over the last axis of the arguments flagged in ``in_batched``."""
+    if layout == "vmap":
+        axes = tuple(-1 if b else None for b in in_batched)
+        return jax.vmap(fun, in_axes=axes, out_axes=-1)
+    f = soa_vmap(fun, in_batched)
+    return barriered(f, min_fanout, batch) if min_fanout else f
+
+
+def _rollout_chunk(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, outputs, layout,
+                   pb, kb, min_fanout):
+    """All steps for one chunk of vehicles (batch last); single device."""
+    dtype = s0.x.dtype
+    B = s0.x.shape[-1]
+    step = make_step(maneuver, dt, integrator, motor_limit)
+    one = _batched(_body(step), (True, True, False, pb, kb), layout, B, min_fanout)
+    fin = _batched(_final_out(maneuver, dt, n_steps), (True, True, pb, kb), layout, B, 0)
+    flags0 = _batched(input_flags, (True, pb), layout, B, 0)(s0, p)
+    flags0 = jnp.broadcast_to(flags0, (B,)).astype(jnp.int32)
+
+    if outputs == "final":
+
+        def f(carry, n):
+            s, fl = carry
+            s, fl, _, _, _ = one(s, fl, n, p, k)
+            return (s, fl), None
+
+        (sN, flN), _ = lax.scan(f, (s0, flags0), jnp.arange(n_steps, dtype=jnp.int32))
+        outN, _, _ = fin(sN, flN, p, k)
+        return BatchFinal(state=sN, out=outN, flags=outN.flags)
+
+    def g(carry, n):
+        s, fl = carry
+        s2, fl2, out, idx, mode = one(s, fl, n, p, k)
+        return (s2, fl2), (s, out, idx, mode)
+
+    def block(carry, n0):
+        ns = n0 + jnp.arange(save_every, dtype=jnp.int32)
+        carry, ys = lax.scan(g, carry, ns)
+        return carry, jax.tree_util.tree_map(lambda a: a[0], ys)
+
+    starts = jnp.arange(n_steps // save_every, dtype=jnp.int32) * save_every
+    body = g if save_every == 1 else block
+    (sN, flN), (ss, outs, idxs, modes) = lax.scan(body, (s0, flags0), starts)
+    outN, idxN, modeN = fin(sN, flN, p, k)
+    cat = lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, a.shape[1:])[None]], axis=0)  # noqa: E731
+    states = jax.tree_util.tree_map(cat, ss, sN)
+    outs = jax.tree_util.tree_map(cat, outs, outN)
+    idxs = cat(jnp.broadcast_to(idxs, idxs.shape[:1] + (B,)), idxN)
+    modes = cat(jnp.broadcast_to(modes, modes.shape[:1] + (B,)), modeN)
+    nN = jnp.asarray(n_steps, jnp.int32)
+    ts = jnp.concatenate([starts, nN[None]]).astype(dtype) * jnp.asarray(dt, dtype)
+    ts = jnp.broadcast_to(ts[:, None], ts.shape + (B,))
+    return Trajectory(t=ts, state=states, mode=modes, segment=idxs, out=outs)
+
+
+def _to_chunks(tree, nc, chunk):
+    """(..., nc*chunk) -> (nc, ..., chunk)."""
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (nc, chunk)), -2, 0), tree)
+
+
+def _from_chunks(tree):
+    """(nc, ..., chunk) -> (..., nc*chunk)."""
+
+    def f(a):
+        a = jnp.moveaxis(a, 0, -2)
+        return a.reshape(a.shape[:-2] + (a.shape[-2] * a.shape[-1],))
+
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _local_run(s0, maneuver, p, k, *, chunk, pb, kb, **kw):
+    """One device's share: its vehicles in chunks of ``chunk``, one after the other."""
+    B = s0.x.shape[-1]
+    nc = B // chunk
+    run = functools.partial(_rollout_chunk, maneuver=maneuver, pb=pb, kb=kb, **kw)
+    if nc == 1:
+        return run(s0, p=p, k=k)
+    xs = (_to_chunks(s0, nc, chunk), _to_chunks(p, nc, chunk) if pb else None, _to_chunks(k, nc, chunk) if kb else None)
+
+    def one_chunk(args):
+        sc, pc, kc = args
+        return run(sc, p=pc if pb else p, k=kc if kb else k)
+
+    return _from_chunks(lax.map(one_chunk, xs))
+
+
+def _spec(a, batched):
+    from jax.sharding import PartitionSpec as P
+
+    return P(*([None] * (jnp.ndim(a) - 1) + ["b"])) if batched else P()
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "outputs", "layout", "pb", "kb",
+                     "chunk", "devices", "min_fanout"),
+    compiler_options=COMPILER_OPTIONS,
+)
+def _simulate_batch(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, outputs, layout, pb,
+                    kb, chunk, devices, min_fanout):
+    dtype = jnp.result_type(s0.x)
+    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+    s0, p, k = cast(s0), cast(p), cast(k)
+    kw = dict(dt=dt, n_steps=n_steps, integrator=integrator, save_every=save_every, motor_limit=motor_limit,
+              outputs=outputs, layout=layout, chunk=chunk, pb=pb, kb=kb, min_fanout=min_fanout)
+    if len(devices) == 1:
+        return _local_run(s0, maneuver, p, k, **kw)
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(devices), ("b",))
+    specs_in = (
+        jax.tree_util.tree_map(lambda a: _spec(a, True), s0),
+        jax.tree_util.tree_map(lambda a: P(), maneuver),
+        jax.tree_util.tree_map(lambda a: _spec(a, pb), p),
+        jax.tree_util.tree_map(lambda a: _spec(a, kb), k),
+    )
+    out_shape = jax.eval_shape(lambda s, m, pp, kk: _local_run(s, m, pp, kk, **kw), s0, maneuver, p, k)
+    specs_out = jax.tree_util.tree_map(lambda a: _spec(a, True), out_shape)
+    f = jax.shard_map(lambda s, m, pp, kk: _local_run(s, m, pp, kk, **kw), mesh=mesh, in_specs=specs_in,
+                      out_specs=specs_out, check_vma=False)
+    return f(s0, maneuver, p, k)
+
+
+def _check_batched_tree(tree, name, single_check, B=None):
+    """Shapes of a batched (batch last) State/QuadParams/Gains; returns B."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    sizes = {np.shape(a)[-1] if np.ndim(a) else None for a in leaves}
+    if None in sizes or len(sizes) != 1:
+        raise ValueError(f"every leaf of batched {name} needs the batch as its LAST axis, of one common size; "
+                         f"got shapes {[np.shape(a) for a in leaves]}")
+    b = sizes.pop()
+    if B is not None and b != B:
+        raise ValueError(f"batched {name} has batch size {b}, but s0 has {B}")
+    single_check(jax.tree_util.tree_map(lambda a: a[..., 0], tree))  # vehicle 0 stands for the shapes
+    return b
+
+
+def simulate_batch(
+    s0: State,
+    maneuver,
+    params: QuadParams,
+    gains: Gains,
+    dt: float = 1e-3,
+    t_final: float = 10.0,
+    integrator: str = "rk4",
+    *,
+    outputs: str = "final",
+    save_every: int = 1,
+    motor_limit: float | None = None,
+    params_batched: bool = False,
+    gains_batched: bool = False,
+    chunk_size: int | None = None,
+    devices=None,
+    layout: str = "soa",
+    min_fanout: int = DEFAULT_MIN_FANOUT,
+):
+    """Simulate a batch of vehicles at once: ``simulate`` with the batch as the LAST axis.
+
+    Same closed loop, integrators and flags as :func:`~geoquad_jax.simulate` (eqs. 2-5 with
+    the controllers of eqs. 11, 19-23, 38-42); the single-vehicle step of ``make_step`` is
+    batched by a transformation (``layout="soa"``: component-wise struct-of-arrays, see
+    :func:`soa_vmap`; ``"vmap"``: plain ``jax.vmap``) -- the equations are not rewritten.
+
+    Args:
+      s0: State with the batch last: x, v, omega ``(3, B)``, R ``(3, 3, B)``.
+      maneuver: a Maneuver or a command (shared by the batch).
+      params, gains: shared (single-vehicle shapes), or per vehicle with the batch last
+        when ``params_batched`` / ``gains_batched`` is True (e.g. m ``(B,)``, J ``(3, 3, B)``,
+        kx ``(B,)`` or ``(3, B)``).
+      dt, t_final, integrator, save_every, motor_limit: as for ``simulate``.
+      outputs: ``"final"`` -> :class:`BatchFinal` (state, control and flags at ``t_final``;
+        memory independent of the horizon) or ``"trajectory"`` -> ``Trajectory`` whose leaves
+        are those of ``jax.vmap(simulate, out_axes=-1)`` (t, mode, segment ``(N, B)``).
+      chunk_size: vehicles per chunk per device (default :data:`DEFAULT_CHUNK`); the scan over
+        time runs chunk after chunk so each chunk stays in cache.  The batch is padded to a
+        multiple of ``chunk * n_devices`` with copies of vehicle 0 (dropped from the result).
+      devices: None (all local devices of the default backend), an int (the first n) or a
+        sequence of devices; the batch is split over them with ``shard_map``.  On a CPU,
+        ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax)
+        gives N host devices, one per core.
+      layout: ``"soa"`` (default) or ``"vmap"``.
+      min_fanout: (``"soa"``) materialize intermediates used this many times or more
+        (0 disables); a speed knob, not a numerical one.
+
+    Recompiles only when a static argument (maneuver structure, dt, t_final, integrator,
+    outputs, shapes, dtypes, chunking, devices) changes; new states, gains or params reuse
+    the compiled executable.
+    """
+    maneuver = as_maneuver(maneuver)
+    if not isinstance(s0, State):
+        raise TypeError(f"s0 must be a geoquad_jax.State (batched, batch last), got {type(s0).__name__}")
+    if not isinstance(params, QuadParams):
+        raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(params).__name__}")
+    if not isinstance(gains, Gains):
+        raise TypeError(f"gains must be a geoquad_jax.Gains, got {type(gains).__name__}")
+    for fld, nd in (("x", 2), ("v", 2), ("R", 3), ("omega", 2)):
+        if np.ndim(getattr(s0, fld)) != nd:
+            raise ValueError(
+                f"s0.{fld} must have shape {(3,) * (nd - 1) + ('B',)} (batch LAST), got {np.shape(getattr(s0, fld))}; "
+                "for one vehicle use simulate"
+            )
+    B = _check_batched_tree(s0, "s0", lambda t: None)
+    if B < 1:
+        raise ValueError("the batch is empty")
+    if params_batched:
+        _check_batched_tree(params, "params", lambda t: validate_params(t), B)
+    else:
+        validate_params(params)
+    if gains_batched:
+        _check_batched_tree(gains, "gains", lambda t: validate_gains(t), B)
+    else:
+        validate_gains(gains)
+    n_steps = validate_time(dt, t_final)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {sorted(INTEGRATORS)}")
+    if outputs not in ("final", "trajectory"):
+        raise ValueError(f"outputs must be 'final' or 'trajectory', got {outputs!r}")
+    if not isinstance(save_every, int) or save_every < 1 or n_steps % save_every:
+        raise ValueError(f"save_every must be a positive integer dividing n_steps = {n_steps}, got {save_every!r}")
+    if motor_limit is not None:
+        motor_limit = float(motor_limit)
+        if not motor_limit > 0:
+            raise ValueError(f"motor_limit must be > 0, got {motor_limit}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if not isinstance(min_fanout, int) or min_fanout < 0:
+        raise ValueError(f"min_fanout must be an int >= 0, got {min_fanout!r}")
+    # strong-typed arrays of one dtype: Python floats (weak types) would retrace the jit
+    dtype = jnp.result_type(s0.x)
+    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+    s0, params, gains = cast(s0), cast(params), cast(gains)
+    devs = _devices(devices)
+    nd = len(devs)
+    per_dev = -(-B // nd)
+    chunk = DEFAULT_CHUNK if chunk_size is None else chunk_size
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    chunk = min(chunk, per_dev)
+    per_dev = -(-per_dev // chunk) * chunk
+    total = per_dev * nd
+    pad = total - B
+    if pad:
+        padf = lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1)  # noqa: E731
+        s0 = jax.tree_util.tree_map(padf, s0)
+        if params_batched:
+            params = jax.tree_util.tree_map(padf, params)
+        if gains_batched:
+            gains = jax.tree_util.tree_map(padf, gains)
+    res = _simulate_batch(
+        s0, maneuver, params, gains, dt=float(dt), n_steps=n_steps, integrator=integrator, save_every=save_every,
+        motor_limit=motor_limit, outputs=outputs, layout=layout, pb=bool(params_batched), kb=bool(gains_batched),
+        chunk=chunk, devices=devs, min_fanout=min_fanout,
+    )
+    if pad:
+        res = jax.tree_util.tree_map(lambda a: a[..., :B], res)
+    return res
+
+
+def _devices(devices):
+    if devices is None:
+        return tuple(jax.local_devices())
+    if isinstance(devices, int):
+        avail = jax.local_devices()
+        if not 1 <= devices <= len(avail):
+            raise ValueError(f"devices={devices}: there are {len(avail)} local devices")
+        return tuple(avail[:devices])
+    devs = tuple(devices)
+    if not devs:
+        raise ValueError("devices must not be empty")
+    return devs

@@ -37,7 +37,7 @@ def add_parser(subparsers):
     p.add_argument("--scale", choices=("attitude", "bandwidth", "all", "none"), default="attitude",
                    help="how to scale the gains when searching for the certifying factor: attitude = kR, kOmega "
                    "times lam; bandwidth = kR lam^2, kOmega lam; all = every gain times lam (default attitude)")
-    add_common(p, out_default="")
+    add_common(p, out_default="")  # (certify always computes in float64; --x64 is accepted for uniformity)
     p.set_defaults(func=run)
     return p
 
@@ -62,6 +62,10 @@ def _gains(args, params):
 
 
 def run(args):
+    import jax
+
+    # the margin is a difference of large numbers (O(1e6) for the paper's gains): always float64
+    jax.config.update("jax_enable_x64", True)
     from . import certificates as C
     from ._types import QuadParams
 

@@ -450,10 +450,10 @@ def certify_scale(gains: Gains, params: QuadParams, psi1=0.5, B=None, ev0_norm=0
     fn = prop3_certificate if mode == "position" else prop6_certificate
     kw = dict(psi1=psi1, B=B) if mode != "position" else dict(psi1=psi1, B=B, ev0_norm=ev0_norm)
     _scaled(gains, 1.0, scaling)  # validates scaling
-    jitted = jax.jit(lambda lam: fn(_scaled(gains, lam, scaling), params, **kw).margin)
-    margin = lambda lam: float(jitted(lam))  # noqa: E731
+    jitted = jax.jit(lambda lam: fn(_scaled(gains, lam, scaling), params, **kw))
+    margin = lambda lam: float(jitted(lam).margin)  # noqa: E731
     if margin(1.0) > 0:
-        return 1.0, fn(gains, params, **kw)
+        return 1.0, jitted(1.0)
     lo, hi = 1.0, 2.0
     while margin(hi) <= 0:
         lo, hi = hi, hi * 2.0
@@ -467,7 +467,7 @@ def certify_scale(gains: Gains, params: QuadParams, psi1=0.5, B=None, ev0_norm=0
             lo = mid
         if hi / lo < 1 + 1e-9:
             break
-    return hi, fn(_scaled(gains, hi, scaling), params, **kw)
+    return hi, jitted(hi)
 
 
 def moment_demand(gains: Gains, params: QuadParams, psi1=0.5):

@@ -235,6 +235,8 @@ def test_certified_region_formulas():
 
 # ------------------------------------------------------------------------------------------
 # every certified sample converges (Props. 1, 3/4, 6/7), per mode, in float32
+# the attitude case shares its compiled chunk function with the runner tests below (SMALL)
+SMALL = dict(mode="attitude", n_samples=96, t_final=3.0, dt=2e-3, omega_max=12.0, seed=11)
 MODE_CASES = {
     "attitude": dict(n_samples=160, t_final=3.0, dt=2e-3, omega_max=12.0),
     "position": dict(n_samples=128, t_final=4.0, dt=2e-3, omega_max=6.0),
@@ -245,7 +247,8 @@ MODE_CASES = {
 @pytest.mark.parametrize("mode", list(MODE_CASES))
 def test_certified_samples_converge(mode):
     cfg = basin.BasinConfig(mode=mode, seed=11, **MODE_CASES[mode])
-    res = basin.run_study(cfg, None, chunk_size=cfg.n_samples, progress=False)
+    chunk = 32 if mode == "attitude" else cfg.n_samples
+    res = basin.run_study(cfg, None, chunk_size=chunk, progress=False)
     d = res.data
     assert res.n == cfg.n_samples
     np.testing.assert_array_equal(d["index"], np.arange(cfg.n_samples))
@@ -270,11 +273,24 @@ def test_certified_samples_converge(mode):
     assert np.all(d["t_conv"][conv] <= cfg.t_final)
     assert s["converged_fraction"] == pytest.approx(conv[d["cls"] != basin.NONFINITE].mean())
     assert "certified regions" in res.summary_table()
+    if mode == "attitude":
+        # the summary carry agrees with the core's simulate on a replayed sample
+        rows = np.flatnonzero(conv)[:2]
+        traj = basin.sample_trajectories(cfg, rows)
+        psi_t = np.asarray(traj.Psi)
+        np.testing.assert_allclose(psi_t[:, -1], d["final_psi"][rows], atol=2e-6)
+        np.testing.assert_allclose(psi_t.max(axis=1), d["max_psi"][rows], atol=2e-6)
+        eom_t = np.linalg.norm(np.asarray(traj.eOmega), axis=-1)
+        t = np.asarray(traj.t[0])
+        for j, row in enumerate(rows):
+            bad = (psi_t[j] > cfg.psi_tol) | (eom_t[j] > cfg.omega_tol)
+            # saved every few steps: the convergence time lies within one saving interval
+            t_last_bad = t[np.flatnonzero(bad).max()] if bad.any() else -np.inf
+            assert t_last_bad < d["t_conv"][row] <= t_last_bad + (t[1] - t[0]) + 1e-6
 
 
 # ------------------------------------------------------------------------------------------
 # runner: chunks, resume, devices, processes
-SMALL = dict(mode="attitude", n_samples=96, t_final=0.4, dt=2e-3, omega_max=20.0, seed=5)
 
 
 @pytest.fixture(scope="module")
@@ -299,7 +315,7 @@ def test_chunk_files_and_manifest(reference, small_cfg):
     files = _files(out)
     assert sorted(files) == ["chunk_000000.npz", "chunk_000001.npz", "chunk_000002.npz", "manifest.json"]
     m = json.loads(files["manifest.json"])
-    assert m["config"] == small_cfg.to_dict() and m["seed"] == 5 and m["chunk_size"] == 32
+    assert m["config"] == small_cfg.to_dict() and m["seed"] == 11 and m["chunk_size"] == 32
     assert sorted(m["chunks"]) == ["0", "1", "2"] and m["versions"]["jax"] == jax.__version__
     assert not [f for f in os.listdir(out) if f.endswith(".tmp")]
     loaded = basin.load_study(out)
@@ -336,7 +352,8 @@ def test_resume_after_interruption_gives_identical_files(reference, small_cfg, t
 
 def test_chunk_size_does_not_change_results(reference, small_cfg):
     _, ref = reference
-    res = basin.run_study(small_cfg, None, chunk_size=48, progress=False)
+    # other chunk boundaries: sample i sits in another lane of another micro-batch
+    res = basin.run_study(small_cfg, None, chunk_size=96, progress=False)
     for k, v in ref.data.items():
         np.testing.assert_array_equal(res.data[k], v, err_msg=k)
 
@@ -384,8 +401,8 @@ def test_cli_and_figures(reference, tmp_path, capsys):
 
     _, ref = reference
     out = str(tmp_path / "cli")
-    argv = ["basin", "--mode", "attitude", "--samples", "96", "--t-final", "0.4", "--dt", "2e-3", "--seed", "5",
-            "--chunk-size", "32", "--out", out, "--no-progress", "--omega-max", "20"]
+    argv = ["basin", "--mode", "attitude", "--samples", "96", "--t-final", "3", "--dt", "2e-3", "--seed", "11",
+            "--chunk-size", "32", "--out", out, "--no-progress", "--omega-max", "12"]
     assert cli.main(argv) == 0
     text = capsys.readouterr().out
     assert "certified regions" in text and "prop1" in text
@@ -432,3 +449,87 @@ def test_bad_config_errors():
         basin.run_study(B(n_samples=4), None, chunk_size=0)
     with pytest.raises(ValueError, match="gains"):
         B(gains=gq.Gains(kx=1.0, kv=1.0, kR=-1.0, kOmega=1.0))
+
+
+def test_two_processes_jax_distributed(reference, tmp_path):
+    """Two local processes under jax.distributed.initialize (127.0.0.1) share one study:
+    each takes the chunks i % 2 == rank; the gathered chunk files equal one process's."""
+    import socket
+
+    ref_out, ref = reference
+    out = str(tmp_path / "dist")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    script = textwrap.dedent(
+        f"""
+        import sys, jax
+        jax.config.update("jax_enable_x64", True)
+        jax.distributed.initialize("127.0.0.1:{port}", num_processes=2, process_id=int(sys.argv[1]),
+                                   initialization_timeout=120)
+        assert jax.process_count() == 2 and jax.local_device_count() == 1
+        from geoquad_jax import basin
+        cfg = basin.BasinConfig(**{SMALL!r})
+        res = basin.run_study(cfg, {out!r}, chunk_size=32, progress=False)
+        print("rank", jax.process_index(), "samples", res.n)
+        """
+    )
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env["JAX_PLATFORMS"] = "cpu"
+    env.pop("XLA_FLAGS", None)
+    procs = [
+        subprocess.Popen([sys.executable, "-c", script, str(r)], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+        for r in range(2)
+    ]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e[-3000:]
+    assert "rank 0 samples 64" in outs[0][0] and "rank 1 samples 32" in outs[1][0]
+    assert sorted(f for f in os.listdir(out) if f.startswith("manifest")) == ["manifest.p0of2.json", "manifest.p1of2.json"]
+    ref_files = _files(ref_out)
+    got = _files(out)
+    for name in ("chunk_000000.npz", "chunk_000001.npz", "chunk_000002.npz"):
+        assert got[name] == ref_files[name], name
+    gathered = basin.load_study(out)
+    for k, v in ref.data.items():
+        np.testing.assert_array_equal(gathered.data[k], v, err_msg=k)
+
+
+def test_regions_agree_with_certificates_module():
+    from geoquad_jax import certificates as C
+
+    rng = np.random.default_rng(1)
+    psi = rng.uniform(0, 2, 500)
+    w = rng.uniform(0, 20, 500)
+    p = gq.QuadParams.paper()
+    k = gq.Gains.paper(p)
+    J = np.asarray(p.J)
+    lam = float(np.linalg.eigvalsh(J).max())
+    mine = basin.certified_regions("position", psi, w, lam, float(k.kR), 0.7)
+    e = np.stack([w, np.zeros(500), np.zeros(500)], axis=1)
+    np.testing.assert_array_equal(mine["prop3"], np.asarray(C.prop3_region_contains(psi, e, k.kR, J, 0.7)))
+    p1 = basin.certified_regions("attitude", psi, w, lam, float(k.kR), 0.7)["prop1"]
+    np.testing.assert_array_equal(p1, np.asarray(C.prop1_contains(psi, e, k.kR, J)))
+
+
+def test_summary_on_hand_made_results():
+    cfg = basin.BasinConfig(mode="position", n_samples=4, sampling="stratified")
+    d = dict(
+        cls=np.array([0, 1, 2, 3], np.int8), index=np.arange(4), weight=np.array([1.0, 3.0, 0.5, 2.0]),
+        psi0=np.array([0.1, 0.5, 1.5, 1.9]), eomega0=np.array([0.1, 0.2, 3.0, 40.0]), bad_set=np.zeros(4, bool),
+        t_conv=np.array([1.0, np.nan, np.nan, np.nan]), ev0=np.zeros(4),
+    )
+    s = basin.summarize(basin.StudyResult(config=cfg, data=d))
+    assert s["counts"] == {"converged": 1, "not converged": 1, "diverged": 1, "non-finite": 1}
+    assert s["converged_fraction"] == pytest.approx(1.0 / 4.5)  # Haar-weighted, non-finite excluded
+    assert s["nonfinite_indices"] == [3]
+    r3 = s["regions"]["prop3"]
+    assert (r3["certified"], r3["certified_converged"], r3["certified_not_converged"]) == (2, 1, 1)
+    assert s["regions"]["prop4"]["certified_diverged_or_nonfinite_indices"] == [2]
+    # the paper's gains do not satisfy (27)-(32): the table says so
+    assert s["gain_certificate"]["certified"] is False
+    assert "do NOT hold" in basin.summary_table(basin.StudyResult(config=cfg, data=d))
+    lo, hi = basin.wilson_interval(0.5, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)

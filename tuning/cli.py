@@ -35,6 +35,7 @@ def add_parser(subparsers):
     p.add_argument("--t-final", type=float, default=None, help="override the task horizon [s]")
     p.add_argument("--robust", type=float, default=0.0, help="draw m and J within +-this fraction (e.g. 0.2)")
     p.add_argument("--hover-n", type=int, default=8, help="number of hover-recovery attitudes")
+    p.add_argument("--max-deg", type=float, default=175.0, help="largest hover initial attitude error [deg] (default 175)")
     p.add_argument("--no-mass", action="store_true", help="start from kx = 16, kv = 5.6 (DiffTune) instead of 16 m, 5.6 m")
     p.add_argument("--patience", type=int, default=10, help="early stopping: held-out evaluations without improvement")
     p.add_argument("--es", action="store_true", help="also run the ES baseline at the same rollout budget")
@@ -53,7 +54,7 @@ def run(args):
 
     from . import figures
     from .loss import Weights, gains_to_theta
-    from .optimize import TuneConfig, es_search, evaluate, tune
+    from .optimize import TuneConfig, es_search, evaluate, prop3_hypotheses, tune
     from .scenarios import make_task
 
     if args.iterations < 1:
@@ -69,9 +70,9 @@ def run(args):
     dtype = jnp.float64 if args.x64 else jnp.float32
     theta0 = gains_to_theta(k0, per_axis=per_axis, dtype=dtype)
     train = make_task(args.task, args.speed, robust=args.robust, seed=args.seed, split="train",
-                      hover_n=args.hover_n, t_final=args.t_final)
+                      hover_n=args.hover_n, t_final=args.t_final, max_deg=args.max_deg)
     val = make_task(args.task, args.speed, robust=args.robust, seed=args.seed, split="val",
-                    hover_n=args.hover_n, t_final=args.t_final)
+                    hover_n=args.hover_n, t_final=args.t_final, max_deg=args.max_deg)
     cfg = TuneConfig(iterations=args.iterations, lr=args.lr, grad_mode=args.mode, dt=args.dt,
                      certified=args.certified, psi1=args.psi1, patience=args.patience, seed=args.seed)
     print(f"geoquad tune: task {args.task}, {sum(g.size for g in train)} training rollouts of "
@@ -94,22 +95,45 @@ def run(args):
         "labels": {"train": [lab for g in train for lab in g.labels], "val": [lab for g in val for lab in g.labels]},
         "config": res.config, "history": res.history,
     }
-    ratios = {k: (np.asarray(rmse0[k]) / np.asarray(rmse1[k])).tolist() for k in rmse0}
+    ratios = {k: (np.asarray(rmse0[k]) / np.asarray(rmse1[k])).tolist() for k in rmse0 if "/" not in k}
     out["rmse_ratio_train"] = ratios
     print(f"  loss: train {l0:.5g} -> {l1:.5g}, held-out {lv0:.5g} -> {lv1:.5g}  ({res.wall_s:.1f} s)")
     print(f"  gains: {res.gains}")
-    print(f"  Prop. 3 margin (psi1 = {args.psi1:g}, B = {res.config['B']:.4g}): {res.history['margin'][0]:.4g} -> "
-          f"{res.margin:.4g}")
-    for k in rmse0:
+    from geoquad_jax import certificates as C
+
+    m_start = float(C.prop3_certificate(k0, gq.QuadParams.paper(), psi1=args.psi1,
+                                        B=res.config["B"], ev0_norm=res.config["ev0"]).margin)
+    out["initial"]["margin"] = m_start
+    moved = (f" (start moved into the certified set: all gains x {res.config['start_scale']:.4g}, margin "
+             f"{res.history['margin'][0]:.4g})" if res.config["start_scale"] != 1.0 else "")
+    print(f"  Prop. 3 margin (psi1 = {args.psi1:g}, B = {res.config['B']:.4g}, ||e_v(0)|| = {res.config['ev0']:.3g}): "
+          f"{m_start:.4g}{moved} -> {res.margin:.4g}")
+    hyp0 = prop3_hypotheses(theta0, train, args.psi1, args.dt)
+    hyp1 = prop3_hypotheses(res.theta, train, args.psi1, args.dt)
+    out["initial"]["prop3_hypotheses"], out["tuned"]["prop3_hypotheses"] = hyp0, hyp1
+    print(f"  Prop. 3 hypotheses (26), (33) at t = 0: max Psi(R(0), Rc(0)) {hyp0['psi0_max']:.3g} -> "
+          f"{hyp1['psi0_max']:.3g}; fraction of instances inside the region {hyp0['in_region']:.2f} -> "
+          f"{hyp1['in_region']:.2f}")
+    for k in ratios:
         print(f"  RMSE e_x [{k}] before {np.round(rmse0[k], 4).tolist()} after {np.round(rmse1[k], 4).tolist()} "
               f"ratio {np.round(ratios[k], 3).tolist()}")
+        print(f"    peak thrust |f| [N] before {np.round(rmse0[k + '/fmax'], 1).tolist()} after "
+              f"{np.round(rmse1[k + '/fmax'], 1).tolist()};  peak ||M|| [N m] before "
+              f"{np.round(rmse0[k + '/Mmax'], 2).tolist()} after {np.round(rmse1[k + '/Mmax'], 2).tolist()}")
     if args.es:
         budget = res.history["rollouts"][-1]
         t = time.time()
         es = es_search(theta0, train, budget, dt=args.dt, weights=weights, seed=args.seed)
-        out["es"] = {"gains": es["gains"], "train_loss": es["loss"], "history": es["history"], "wall_s": time.time() - t,
-                     "budget_rollouts": budget}
-        print(f"  ES baseline at {budget} rollouts: best loss {es['loss']:.5g} ({time.time() - t:.1f} s)")
+        wall_es = time.time() - t
+        les, rmse_es = evaluate(jnp.asarray(es["theta"], dtype), train, args.dt, weights)
+        lves, _ = evaluate(jnp.asarray(es["theta"], dtype), val, args.dt, weights)
+        out["es"] = {"gains": es["gains"], "train_loss": les, "val_loss": lves, "train_rmse": rmse_es,
+                     "history": es["history"], "wall_s": wall_es, "budget_rollouts": budget}
+        print(f"  ES baseline at {budget} rollouts: train loss {les:.5g}, held-out {lves:.5g} ({wall_es:.1f} s); "
+              f"gains {es['gains']}")
+        for k in ratios:
+            print(f"    ES RMSE e_x [{k}] {np.round(rmse_es[k], 4).tolist()}, peak |f| "
+                  f"{np.round(rmse_es[k + '/fmax'], 1).tolist()} N, peak ||M|| {np.round(rmse_es[k + '/Mmax'], 2).tolist()} N m")
     if not args.no_figures:
         figures.plot_losses(res.history, os.path.join(args.out, "loss.png"), title=f"{args.task}")
         figures.plot_gains(res.history, os.path.join(args.out, "gains.png"))

@@ -71,7 +71,7 @@ def gains_to_theta(k: gq.Gains, per_axis: bool = False, dtype=None):
 
 
 def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
-    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, sum ||e_x||^2 / N)."""
+    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, (sum ||e_x||^2 / N, max |f|, max ||M||))."""
     n_steps = int(round(group.t_final / dt))
     if abs(n_steps * dt - group.t_final) > 1e-9 * max(1.0, group.t_final):
         raise ValueError(f"t_final = {group.t_final} is not a whole number of steps dt = {dt}")
@@ -86,7 +86,7 @@ def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
         mg = p.m * p.g
 
         def body(carry, n):
-            s, acc, accx = carry
+            s, acc, accx, fmax, Mmax = carry
             s2, out, _, _ = step(s, n, p, k)
             ex2 = jnp.sum(out.ex**2)
             val = (weights.x * ex2 + weights.psi * out.Psi + weights.omega * jnp.sum(out.eOmega**2)
@@ -94,20 +94,23 @@ def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
             ok = jnp.isfinite(val)
             val = jnp.where(ok, jnp.minimum(val, _CAP), _CAP)
             ex2 = jnp.where(jnp.isfinite(ex2), jnp.minimum(ex2, _CAP), _CAP)
-            return (s2, acc + val, accx + ex2), None
+            fmax = jnp.maximum(fmax, jax.lax.stop_gradient(jnp.abs(out.f)))
+            Mmax = jnp.maximum(Mmax, jax.lax.stop_gradient(jnp.sqrt(jnp.sum(out.M**2))))
+            return (s2, acc + val, accx + ex2, fmax, Mmax), None
 
         if remat:
             body = jax.checkpoint(body)
         z = jnp.zeros((), dtype)
-        (_, acc, accx), _ = jax.lax.scan(body, (s0, z, z), jnp.arange(n_steps, dtype=jnp.int32))
-        return acc / n_steps, accx / n_steps
+        (_, acc, accx, fmax, Mmax), _ = jax.lax.scan(body, (s0, z, z, z, z), jnp.arange(n_steps, dtype=jnp.int32))
+        return acc / n_steps, (accx / n_steps, fmax, Mmax)
 
     return loss
 
 
 def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4"):
     """``f(theta, data) -> (loss, aux)`` over a task; ``data`` = the groups' batched pytrees
-    (from :func:`task_data`), aux = {group name: per-instance mean ||e_x||^2}."""
+    (from :func:`task_data`), aux = {group name: per-instance mean ||e_x||^2,
+    group name + "/fmax": per-instance max |f| [N], group name + "/Mmax": max ||M|| [N m]}."""
     fns = [_rollout_loss(g, dt, weights, remat, integrator) for g in groups]
     ws = [float(g.weight) for g in groups]
     names = [g.name for g in groups]
@@ -117,9 +120,11 @@ def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False,
         total = 0.0
         aux = {}
         for fn, w, name, (man, s0, p) in zip(fns, ws, names, data):
-            l, ex2 = jax.vmap(fn, in_axes=(None, 0, 0, 0))(theta, man, s0, p)
+            l, (ex2, fmax, Mmax) = jax.vmap(fn, in_axes=(None, 0, 0, 0))(theta, man, s0, p)
             total = total + w * jnp.mean(l)
             aux[name] = ex2
+            aux[name + "/fmax"] = fmax
+            aux[name + "/Mmax"] = Mmax
         return total / wsum, aux
 
     return f

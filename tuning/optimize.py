@@ -33,7 +33,7 @@ from geoquad_jax import certificates as cert
 from .loss import Weights, make_task_loss, make_value_and_grad, task_data, theta_to_gains
 from .scenarios import task_B
 
-__all__ = ["TuneConfig", "TuneResult", "tune", "es_search", "margin_of_theta", "evaluate"]
+__all__ = ["TuneConfig", "TuneResult", "tune", "es_search", "margin_of_theta", "evaluate", "prop3_hypotheses"]
 
 
 @dataclass
@@ -86,7 +86,8 @@ _EVAL_CACHE: dict = {}
 
 
 def evaluate(theta, groups, dt=2.5e-3, weights=Weights(), integrator="rk4"):
-    """Loss and per-instance RMSE of e_x over a task (jitted primal, compiled once per task)."""
+    """Loss and, per group, the per-instance RMSE of e_x (key = group name) and the peak thrust
+    |f| and moment ||M|| (keys name/fmax, name/Mmax); jitted primal, compiled once per task."""
     if not groups:
         return float("nan"), {}
     theta = jnp.asarray(theta)
@@ -96,7 +97,7 @@ def evaluate(theta, groups, dt=2.5e-3, weights=Weights(), integrator="rk4"):
         data = task_data(groups, theta.dtype)
         _EVAL_CACHE[key] = (jax.jit(lambda th: f(th, data)), groups)  # keep groups alive: ids stay unique
     val, aux = _EVAL_CACHE[key][0](theta)
-    return float(val), {k: np.sqrt(np.asarray(v)).tolist() for k, v in aux.items()}
+    return float(val), {k: (np.asarray(v) if "/" in k else np.sqrt(np.asarray(v))).tolist() for k, v in aux.items()}
 
 
 def _optimizer(cfg: TuneConfig):
@@ -259,3 +260,24 @@ def es_search(theta0, train_groups, budget_rollouts, popsize=8, sigma0=0.3, dt=2
         if progress:
             print(f"es: rollouts {used}, best {best_l:.5g}, sigma {sigma:.3g}")
     return {"theta": best_th, "loss": best_l, "history": hist, "gains": gains_dict(best_th)}
+
+
+def prop3_hypotheses(theta, groups, psi1, dt=2.5e-3):
+    """Check Proposition 3's hypotheses (26) and (33) at t = 0 on every instance of a task.
+
+    Returns dict(psi0_max = max Psi(R(0), Rc(0)), in_region = fraction of instances with
+    Psi0 < psi1 and ||e_Omega(0)||^2 < (2 / lmax(J)) kR (psi1 - Psi0)).  (Rc(0) depends on the gains.)
+    """
+    k = theta_to_gains(jnp.asarray(theta))
+    psis, inside = [], []
+    for g in groups:
+        def one(man, s0, p):
+            st = gq.make_step(man, dt)
+            _, out, _, _ = st(s0, 0, p, k)
+            return out.Psi, cert.prop3_region_contains(out.Psi, out.eOmega, k.kR, p.J, psi1)
+
+        ps, ins = jax.vmap(one)(g.maneuver, g.s0, g.params)
+        psis.append(np.asarray(ps))
+        inside.append(np.asarray(ins))
+    psis, inside = np.concatenate(psis), np.concatenate(inside)
+    return {"psi0_max": float(psis.max()), "in_region": float(inside.mean())}

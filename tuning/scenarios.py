@@ -159,12 +159,13 @@ def task_B(groups) -> float:
     return max(g.B for g in groups)
 
 
-def make_task(task: str, speed=None, robust=0.0, seed=0, split="train", hover_n=8, t_final=None):
+def make_task(task: str, speed=None, robust=0.0, seed=0, split="train", hover_n=8, t_final=None, max_deg=175.0):
     """The groups of a named task.
 
     task: "hover" | "circle" | "figure8" | "section7" | "mixed" | "difftune".
     speed: for "circle"/"figure8": one speed or a list (default 1, 2, 3 m/s for circles).
     split: "train" or "val" (held-out: other attitude samples, speeds shifted by 0.25 m/s).
+    max_deg: the largest initial attitude error of the hover recoveries.
     """
     val = split == "val"
     s = seed + (1000 if val else 0)
@@ -176,7 +177,7 @@ def make_task(task: str, speed=None, robust=0.0, seed=0, split="train", hover_n=
         speeds = tuple(v + 0.25 for v in speeds)
     tf = lambda d: d if t_final is None else t_final  # noqa: E731
     if task == "hover":
-        return [hover_group(hover_n, seed=s, robust=robust, t_final=tf(4.0))]
+        return [hover_group(hover_n, max_deg=max_deg, seed=s, robust=robust, t_final=tf(4.0))]
     if task == "circle":
         return [circle_group(speeds, robust=robust, seed=s, t_final=tf(10.0))]
     if task == "figure8":
@@ -184,7 +185,7 @@ def make_task(task: str, speed=None, robust=0.0, seed=0, split="train", hover_n=
     if task == "section7":
         return [section7_group(robust=robust, seed=s)]
     if task == "mixed":
-        return [hover_group(hover_n, seed=s, robust=robust, t_final=tf(4.0)),
+        return [hover_group(hover_n, max_deg=max_deg, seed=s, robust=robust, t_final=tf(4.0)),
                 circle_group(speeds, robust=robust, seed=s, t_final=tf(10.0)),
                 figure8_group((1.5,) if not val else (1.75,), robust=robust, seed=s, t_final=tf(10.0))]
     if task == "difftune":

@@ -88,6 +88,7 @@ def summarize(result, psi1=None, max_list: int = 20) -> dict:
             "certified_not_converged": int((c_in == NOT_CONVERGED).sum()),
             "certified_diverged": int((c_in == DIVERGED).sum()),
             "certified_failing_indices": idx[fail][:max_list].tolist(),
+            "certified_diverged_or_nonfinite_indices": idx[fail_hard][:max_list].tolist(),
             "n_certified_failing": int(fail.sum()),
             "n_certified_diverged_or_nonfinite": int(fail_hard.sum()),
             "certified_mass": weighted_fraction(inside[finite], w[finite])[0],
@@ -117,11 +118,44 @@ def summarize(result, psi1=None, max_list: int = 20) -> dict:
         "regions": reg,
         "psi1": cfg.psi1 if psi1 is None else psi1,
     }
+    out["gain_certificate"] = gain_certificate(result, out["psi1"])
     t = getattr(result, "timing", None) or {}
     if t.get("run_s"):
         out["samples_per_s"] = t["samples"] / t["run_s"]
         out["vehicle_steps_per_s"] = t["samples"] * cfg.n_steps / t["run_s"]
     return out
+
+
+def gain_certificate(result, psi1) -> dict | None:
+    """Prop. 3 (position) / Prop. 6 (velocity) gain conditions, (27)-(32) / (46)-(48), at
+    ``psi1`` from :mod:`geoquad_jax.certificates` (None in attitude mode: Prop. 1 has no
+    gain condition beyond kR, kOmega > 0).  B is the command's bound (25)/(44) over the
+    horizon (times 1.01) and ||e_v(0)|| the largest over the samples."""
+    cfg = result.config
+    if cfg.mode == "attitude":
+        return None
+    try:
+        import jax
+
+        from .. import certificates as C
+        from .._types import Gains, QuadParams
+
+        with jax.enable_x64(True):
+            p = QuadParams(**{k: jax.numpy.asarray(getattr(cfg.params, k)) for k in ("m", "J", "d", "c_tf", "g")})
+            k = Gains(**{n: jax.numpy.asarray(getattr(cfg.gains, n)) for n in ("kx", "kv", "kR", "kOmega")})
+            B = C.default_B(cfg.command, p, cfg.t_final)
+            if cfg.mode == "position":
+                ev0 = float(np.max(result.data["ev0"])) if len(result.data.get("ev0", [])) else 0.0
+                cert = C.prop3_certificate(k, p, psi1=psi1, B=B, ev0_norm=ev0)
+                name = "prop3 (27)-(32)"
+            else:
+                cert = C.prop6_certificate(k, p, psi1=psi1, B=B)
+                name = "prop6 (46)-(48)"
+            d = cert.summary()
+        return {"conditions": name, "psi1": psi1, "B": float(B), "margin": d["margin"], "certified": d["certified"],
+                "binding": d["binding"]}
+    except Exception as err:  # noqa: BLE001 - the certificate is an optional extra
+        return {"error": f"{type(err).__name__}: {err}"}
 
 
 def summary_table(result, psi1=None) -> str:
@@ -145,7 +179,8 @@ def summary_table(result, psi1=None) -> str:
     if s["nonfinite_indices"]:
         lines.append(f"  non-finite sample indices (replay): {s['nonfinite_indices']}")
     hdr = f"  {'region':<12} {'certified':>9} {'mass':>7} {'conv':>7} {'not-yet':>7} {'div/nan':>7} {'outside':>8} {'conv.frac.outside':>18}"
-    lines.append(f"  certified regions (psi1 = {s['psi1']:g}; initial-condition tests only, gain conditions not checked):")
+    note = "Prop. 1 needs only kR, kOmega > 0" if s["mode"] == "attitude" else "gain conditions: see the last line"
+    lines.append(f"  certified regions (psi1 = {s['psi1']:g}; initial-condition tests; {note}):")
     lines.append(hdr)
     for name, r in s["regions"].items():
         lo, hi = r["converged_fraction_outside_wilson"]
@@ -158,13 +193,20 @@ def summary_table(result, psi1=None) -> str:
         if r["n_certified_diverged_or_nonfinite"]:
             lines.append(
                 f"    !! {r['n_certified_diverged_or_nonfinite']} certified samples diverged or went non-finite: a bug or a "
-                f"finding; replay indices {r['certified_failing_indices']}"
+                f"finding; replay indices {r['certified_diverged_or_nonfinite_indices']}"
             )
         elif r["certified_not_converged"]:
             lines.append(
                 f"    certified but not yet converged at t_final (horizon/tolerance, not a violation): indices "
                 f"{r['certified_failing_indices']}"
             )
+    g = s.get("gain_certificate")
+    if g and "margin" in g:
+        verdict = "hold" if g["certified"] else "do NOT hold: the region is not certified for these gains"
+        lines.append(
+            f"  gain conditions {g['conditions']} at psi1={g['psi1']:g}, B={g['B']:.4g}: margin {g['margin']:.4g} -> "
+            f"{verdict}"
+        )
     if "samples_per_s" in s:
         lines.append(f"  rate: {s['samples_per_s']:.1f} samples/s = {s['vehicle_steps_per_s']:.3g} vehicle-steps/s")
     return "\n".join(lines)

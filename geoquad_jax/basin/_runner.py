@@ -41,9 +41,10 @@ from . import _study
 from ._sampling import PAD_MULTIPLE
 from ._study import BasinConfig, classify, make_sample_fn
 
-__all__ = ["StudyResult", "run_study", "load_study", "compile_chunk", "DEFAULT_CHUNK"]
+__all__ = ["StudyResult", "run_study", "load_study", "compile_chunk", "sample_trajectories", "DEFAULT_CHUNK", "DEFAULT_MICRO"]
 
-DEFAULT_CHUNK = 1024
+DEFAULT_CHUNK = 4096
+DEFAULT_MICRO = 128  # samples per vmap on one device (cache-sized on a CPU)
 MANIFEST_VERSION = 1
 
 # ------------------------------------------------------------------------------------------
@@ -104,27 +105,37 @@ def _versions() -> dict:
 _COMPILED: dict = {}
 
 
-def compile_chunk(config: BasinConfig, chunk_size: int, devices=None):
+def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batch: int = DEFAULT_MICRO):
     """The compiled ``f(indices int32[padded]) -> dict of arrays`` for one chunk, cached.
 
-    The batch is padded to a multiple of the device count and split over ``devices``
-    (default: all local devices) with ``shard_map``; returns ``(f, padded_size)``.
+    The chunk is split evenly over ``devices`` (default: all local devices); on each
+    device it runs as a ``lax.map`` over micro-batches of ``micro_batch`` samples (a
+    ``vmap`` each: small enough for the intermediates to stay in cache on a CPU), padded
+    with the following sample indices.  Returns ``(f, padded_size)``.
     """
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
-    # per-device batch padded to a multiple of PAD_MULTIPLE so every sample runs on XLA's
-    # vector path (a scalar remainder loop may round differently): results then do not
-    # depend on the chunk size or the device count
-    per_dev = int(math.ceil(chunk_size / nd / PAD_MULTIPLE) * PAD_MULTIPLE)
+    if isinstance(micro_batch, bool) or not isinstance(micro_batch, (int, np.integer)) or micro_batch <= 0:
+        raise ValueError(f"micro_batch must be a positive integer, got {micro_batch!r}")
+    micro = int(-(-int(micro_batch) // PAD_MULTIPLE) * PAD_MULTIPLE)
+    per_dev = int(math.ceil(chunk_size / nd / micro) * micro)
     padded = per_dev * nd
-    key = (config.key(), id(config.command) if config._user_command else None, padded, tuple(d.id for d in devices))
+    cfg_key = {k: v for k, v in config.to_dict().items() if k != "n_samples"}  # the program does not depend on N
+    key = (json.dumps(cfg_key, sort_keys=True), id(config.command) if config._user_command else None, padded, micro,
+           tuple(d.id for d in devices))
     if key in _COMPILED:
         return _COMPILED[key]
     if config.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ValueError("dtype='float64' needs jax_enable_x64 (jax.config.update('jax_enable_x64', True), or --x64)")
     fn = make_sample_fn(config)
     p, k = _study.cast_params(config)
-    batched = jax.vmap(fn, in_axes=(0, None, None))
+    vfn = jax.vmap(fn, in_axes=(0, None, None))
+
+    def batched(idx, p, k):
+        blocks = idx.reshape(per_dev // micro, micro)
+        out = jax.lax.map(lambda b: vfn(b, p, k), blocks)
+        return jax.tree_util.tree_map(lambda a: a.reshape((per_dev,) + a.shape[2:]), out)
+
     # One single-device executable per device, dispatched asynchronously (the devices run
     # concurrently): the same program as on one device, so bitwise the same results.
     # (A shard_map/SPMD program over a multi-device mesh rounds differently on XLA:CPU.)
@@ -235,6 +246,7 @@ def run_study(
     process_index: int | None = None,
     process_count: int | None = None,
     max_chunks: int | None = None,
+    micro_batch: int = DEFAULT_MICRO,
 ) -> StudyResult:
     """Run (or resume) a basin study.
 
@@ -251,6 +263,7 @@ def run_study(
       process_index, process_count: this process's share (chunks ``i % count == index``);
         default ``jax.process_index()``, ``jax.process_count()``.
       max_chunks: stop after computing this many chunks (for tests of interruption).
+      micro_batch: samples per vmap on one device (a compute detail; default 128).
 
     Returns a :class:`StudyResult` of the samples this process has (all of them with one
     process; use :func:`load_study` to gather a multi-process study).
@@ -285,12 +298,20 @@ def run_study(
     if out is not None:
         os.makedirs(out, exist_ok=True)
         mpath = os.path.join(out, _manifest_name(pi, pc))
+        if overwrite:
+            # one process: clear the folder's study; several: only this process's share
+            if pc == 1:
+                victims = glob.glob(os.path.join(out, "manifest*.json")) + glob.glob(os.path.join(out, "chunk_*.npz"))
+            else:
+                victims = [mpath] + [os.path.join(out, _chunk_name(c)) for c in mine]
+            for path in victims:
+                if os.path.exists(path):
+                    os.unlink(path)
         existing = _read_manifests(out)
-        if existing and overwrite:
-            for path in glob.glob(os.path.join(out, "manifest*.json")) + glob.glob(os.path.join(out, "chunk_*.npz")):
-                os.unlink(path)
-            existing = []
-        if existing and not resume:
+        # with several processes the others' manifests appear concurrently: only this
+        # process's own earlier manifest means "already holds a study"
+        blocking = bool(existing) if pc == 1 else os.path.exists(mpath)
+        if blocking and not resume:
             raise ValueError(
                 f"{out!r} already holds a basin study; pass resume=True (--resume) to continue it, "
                 "overwrite=True to replace it, or choose another folder"
@@ -327,7 +348,7 @@ def run_study(
     parts: dict = {}
     if todo:
         t0 = time.perf_counter()
-        run, padded = compile_chunk(config, chunk_size, devices)
+        run, padded = compile_chunk(config, chunk_size, devices, micro_batch)
         timing["compile_s"] = time.perf_counter() - t0
         bar = None
         if progress:
@@ -398,3 +419,27 @@ def load_study(out: str, command=None, allow_partial: bool = False) -> StudyResu
     manifest = dict(ms[0])
     manifest["chunks"] = {str(c): chunks[c] for c in sorted(chunks)}
     return StudyResult(config=config, data=_concat(parts), manifest=manifest)
+
+
+def sample_trajectories(config: BasinConfig, indices, save_every: int | None = None):
+    """Full trajectories (``geoquad_jax.Trajectory``, leading axis = sample) of a few samples
+    of a study, e.g. to plot or to replay a certified sample that failed.
+
+    Same initial conditions, command, params, gains, integrator and motor limit as the
+    study; ``save_every`` defaults to about 500 saved samples over the horizon.
+    """
+    from .._simulate import simulate
+    from ._sampling import sample_initial_conditions
+
+    if config.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError("dtype='float64' needs jax_enable_x64")
+    n_steps = config.n_steps
+    if save_every is None:
+        save_every = max(1, n_steps // 500)
+        while n_steps % save_every:
+            save_every -= 1
+    ic = sample_initial_conditions(config, np.asarray(indices))
+    p, k = _study.cast_params(config)
+    sim = lambda s0: simulate(s0, config.command, p, k, dt=config.dt, t_final=config.t_final,  # noqa: E731
+                              integrator=config.integrator, save_every=save_every, motor_limit=config.motor_limit)
+    return jax.vmap(sim)(ic.state)

@@ -21,6 +21,7 @@ a grid ``omega_magnitudes``) times a direction uniform on S^2.  Position and vel
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -160,18 +161,25 @@ def sample_initial_conditions(config, indices=None) -> InitialConditions:
     if indices.ndim != 1 or (indices.size and (indices.min() < 0 or indices.max() >= 2**31 - 1)):
         raise ValueError("indices must be a 1-D array of non-negative sample indices below 2**31 - 1")
     key = jax.random.key(config.seed)
-    fn = jax.jit(jax.vmap(lambda i: sample_one(key, i, **config.sampling_kwargs())))
+    skw = config.sampling_kwargs()
+    fn = _sampler(tuple(sorted((k, skw[k]) for k in skw)))
     # pad to a multiple of PAD_MULTIPLE: XLA:CPU's vector loops and their scalar remainder
     # may round differently, and the padding keeps every sample on the vector path
     n = len(indices)
     padded = np.zeros(-(-max(n, 1) // PAD_MULTIPLE) * PAD_MULTIPLE, np.int32)
     padded[:n] = indices
-    out = fn(jnp.asarray(padded))
+    out = fn(key, jnp.asarray(padded))
     return jax.tree_util.tree_map(lambda a: a[:n], out)
 
 
 # batches are padded to a multiple of this (per device), see sample_initial_conditions
 PAD_MULTIPLE = 64
+
+
+@functools.lru_cache(maxsize=32)
+def _sampler(skw_items):
+    skw = dict(skw_items)
+    return jax.jit(jax.vmap(lambda key, i: sample_one(key, i, **skw), in_axes=(None, 0)))
 
 
 def _check_sampling_args(sampling, n_strata, omega_max, omega_magnitudes, x_radius, v_radius):

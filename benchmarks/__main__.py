@@ -1,0 +1,184 @@
+"""``python -m benchmarks all|quick|<name> [--out DIR]`` from the repository root.
+
+``all`` (< 10 min here) regenerates benchmarks/RESULTS.md, results.json and
+rate_vs_batch.png; ``quick`` (< 1 min) runs a reduced set (what CI smoke-tests) and writes
+into --out (default: a ``quick/`` folder next to this file).  ``<name>`` runs one benchmark:
+throughput, numpy, limits, gradient, compile, rotorpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+NAMES = ("limits", "throughput", "numpy", "rotorpy", "gradient", "compile")
+
+CONFIGS = {
+    "all": {"batches": [1, 64, 1024, 4096, 16384, 65536], "steps": 100, "repeats": 3, "ref_batch": 4096,
+            "batches_2dev": [1024, 4096, 16384, 65536], "numpy_batches": [1024, 4096, 16384], "numpy_steps": 10,
+            "grad_batch": 256, "grad_steps": 1000, "grad_modes": ["forward", "jvp", "grad_ckpt"],
+            "rotorpy_batch": 4096, "rotorpy_steps": 20},
+    "quick": {"batches": [256, 4096], "steps": 50, "repeats": 2, "ref_batch": 4096, "n_variants": 0, "naive": False,
+              "batches_2dev": [4096], "f64_2dev": False, "numpy_batches": [4096], "numpy_steps": 5,
+              "cost_variants": False, "matmul_n": 1024, "copy_mb": 64, "grad_modes": [], "compile_batch": False,
+              "compile_t_final": 1.0, "rotorpy_batch": 1024, "rotorpy_steps": 5, "numpy_check": False},
+    # the in-process smoke test: tiny, no child processes
+    "tiny": {"batches": [64], "steps": 10, "repeats": 1, "ref_batch": 64, "n_variants": 0, "naive": False,
+             "two_devices": False, "numpy_batches": [64], "numpy_steps": 2, "cost_batch": 64, "cost_variants": False,
+             "matmul_n": 256, "copy_mb": 8, "grad_modes": [], "compile_batch": False, "compile_t_final": 0.01,
+             "rotorpy_batch": 8, "rotorpy_steps": 2, "numpy_check": False, "names": ["limits", "throughput", "numpy"]},
+}
+
+
+def _module(name):
+    import importlib
+
+    mod = {"numpy": "numpy_baseline", "compile": "compile_time", "rotorpy": "rotorpy_peer"}.get(name, name)
+    return importlib.import_module(f"benchmarks.{mod}")
+
+
+def summary(results):
+    """The headline table: our rate, NumPy's, RotorPy's and the limit, with ratios (one run)."""
+    from ._common import fmt, md_table
+
+    thr = results.get("throughput")
+    if not thr:
+        return ""
+    from .throughput import best
+
+    ref_b = max(r["batch"] for r in thr["rows"])
+    ours1 = best(thr, devices=1, dtype="float32", mode="position", integrator="rk4", feedforward=True, layout="soa",
+                 api="simulate_batch")
+    ours2 = best(thr, devices=2, dtype="float32", mode="position", integrator="rk4", feedforward=True, layout="soa",
+                 api="simulate_batch")
+    ours = max([r for r in (ours1, ours2) if r], key=lambda r: r["rate"])
+    f64 = best(thr, dtype="float64", mode="position", integrator="rk4", layout="soa")
+    rows = [("geoquad_jax simulate_batch, f32, best", ours["rate"], 1.0, f"batch {ours['batch']}, {ours['devices']} dev")]
+    if ours1 and ours2:
+        rows.append(("  ... 1 device (best batch)", ours1["rate"], ours1["rate"] / ours["rate"], f"batch {ours1['batch']}"))
+        rows.append(("  ... 2 devices (best batch)", ours2["rate"], ours2["rate"] / ours["rate"], f"batch {ours2['batch']}"))
+    if f64:
+        rows.append(("geoquad_jax simulate_batch, f64, best", f64["rate"], f64["rate"] / ours["rate"],
+                     f"batch {f64['batch']}, {f64['devices']} dev"))
+    naive = best(thr, api="vmap_simulate")
+    if naive:
+        rows.append(("jax.vmap(simulate), f32", naive["rate"], naive["rate"] / ours["rate"], f"batch {naive['batch']}"))
+    vm = best(thr, layout="vmap", api="simulate_batch")
+    if vm:
+        rows.append(("simulate_batch layout='vmap', f32", vm["rate"], vm["rate"] / ours["rate"], f"batch {vm['batch']}"))
+    noff = best(thr, feedforward=False)
+    if noff:
+        rows.append(("same, feed-forward DROPPED (not our controller)", noff["rate"], noff["rate"] / ours["rate"],
+                     f"batch {noff['batch']}"))
+    nb = results.get("numpy")
+    if nb:
+        for dt in ("float32", "float64"):
+            rs = [r for r in nb["rows"] if r["dtype"] == dt]
+            if rs:
+                b = max(rs, key=lambda r: r["rate"])
+                rows.append((f"NumPy vectorized baseline, {dt}", b["rate"], b["rate"] / ours["rate"], f"batch {b['batch']}"))
+    rp = results.get("rotorpy")
+    if rp and not rp.get("skipped"):
+        rows.append(("RotorPy batched SE3Control", rp["rate"], rp["rate"] / ours["rate"], f"batch {rp['batch']}"))
+    elif rp:
+        rows.append(("RotorPy batched SE3Control", None, None, "not installed (skipped)"))
+    lim = results.get("limits")
+    if lim:
+        c = lim["costs"][0]
+        fl, by = c["flops_per_vehicle_step"], c["bytes_per_vehicle_step"]
+        el = lim["elementwise_f32_flops"] / fl
+        mm = lim["matmul_f32_flops"] / fl
+        bw = lim["copy_bytes_per_s"] / by
+        rows.append(("limit: fused element-wise FLOP/s / compiled FLOP per step", el, el / ours["rate"],
+                     f"{fmt(fl)} FLOP/step; ours = {fmt(ours['rate'] / el)} of it"))
+        rows.append(("limit: matmul FLOP/s / compiled FLOP per step", mm, mm / ours["rate"],
+                     f"ours = {fmt(ours['rate'] / mm)} of it"))
+        rows.append(("limit: copy bandwidth / bytes per step", bw, bw / ours["rate"],
+                     f"{fmt(by)} B/step; ours = {fmt(ours['rate'] / bw)} of it"))
+    del ref_b
+    return md_table(["what", "vehicle-steps/s", "ratio to ours", "note"], rows)
+
+
+def write_results(results, cfg_name, out, argv):
+    from ._common import machine_info
+
+    os.makedirs(out, exist_ok=True)
+    info = machine_info()
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump({"machine": info, "config": cfg_name, "results": results}, f, indent=1, default=str)
+    if "throughput" in results:
+        from .throughput import plot
+
+        thr = dict(results["throughput"])
+        nb = results.get("numpy")
+        if nb:
+            b = max((r for r in nb["rows"] if r["dtype"] == "float32"), key=lambda r: r["rate"], default=None)
+            if b:
+                thr["hlines"] = [{"rate": b["rate"], "label": "NumPy float32 (best batch)", "color": "C3"}]
+        plot(thr, os.path.join(out, "rate_vs_batch.png"))
+    lines = [
+        "# geoquad-jax benchmark results",
+        "",
+        f"Generated by `{argv}` (from the repository root), config `{cfg_name}`.",
+        "",
+        "| machine | |",
+        "|---|---|",
+    ]
+    lines += [f"| {k} | {v} |" for k, v in info.items()]
+    lines += ["", "All rates are vehicle-steps per second (batch x steps / wall time), warm-up (compilation)",
+              "excluded, `block_until_ready`, median of repeats, measured in ONE run, so the ratios are",
+              "comparable even when the absolute figures move with the machine's load (see load average above;",
+              "this machine is shared with other jobs).", ""]
+    s = summary(results)
+    if s:
+        lines += ["## Summary: ours vs NumPy vs RotorPy vs the machine's limit", "", s, ""]
+    titles = {"limits": "Machine limits and cost per vehicle-step", "throughput": "Throughput sweep",
+              "numpy": "Vectorized NumPy baseline (same closed loop, exact feed-forward by hand)",
+              "rotorpy": "RotorPy", "gradient": "Gradient with respect to the gains", "compile": "Compile time"}
+    for name in NAMES:
+        if name in results:
+            lines += [f"## {titles[name]}", "", _module(name).table(results[name]), ""]
+    if "throughput" in results:
+        lines += ["![rate vs batch](rate_vs_batch.png)", ""]
+    with open(os.path.join(out, "RESULTS.md"), "w") as f:
+        f.write("\n".join(lines))
+    return os.path.join(out, "RESULTS.md")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "_child":  # internal: python -m benchmarks _child <name> <json>
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        print(json.dumps(_module(argv[1]).child(argv[2:])))
+        return 0
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
+    ap.add_argument("what", choices=["all", "quick", "tiny", *NAMES])
+    ap.add_argument("--out", default=None, help="output folder (default: benchmarks/ for all, benchmarks/quick otherwise)")
+    a = ap.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # float32 runs use float32 arrays explicitly
+    cfg_name = a.what if a.what in CONFIGS else "all"
+    cfg = CONFIGS[cfg_name]
+    names = tuple(cfg.get("names", NAMES)) if a.what in CONFIGS else (a.what,)
+    out = a.out or (HERE if a.what == "all" else os.path.join(HERE, "quick" if a.what != "tiny" else "tiny"))
+    results = {}
+    t_all = time.perf_counter()
+    for name in names:
+        t0 = time.perf_counter()
+        results[name] = _module(name).run(cfg)
+        print(f"[benchmarks] {name}: {time.perf_counter() - t0:.1f} s", flush=True)
+    results["_wall_s"] = time.perf_counter() - t_all
+    path = write_results(results, cfg_name, out, "python -m benchmarks " + " ".join(argv))
+    print(f"[benchmarks] wrote {path} ({results['_wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

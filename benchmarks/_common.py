@@ -1,0 +1,130 @@
+"""Shared helpers: timing (warm-up excluded, block_until_ready, median of repeats), machine
+information, batched initial states."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def block(x):
+    import jax
+
+    jax.tree_util.tree_map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
+    return x
+
+
+def timeit(fn, repeats=3, warmup=1):
+    """Median wall time of ``fn()`` over ``repeats`` runs after ``warmup`` runs (results blocked)."""
+    for _ in range(warmup):
+        block(fn())
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        block(fn())
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info():
+    import jax
+    import jaxlib
+    import numpy
+
+    info = {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "numpy": numpy.__version__,
+        "platform": platform.platform(),
+    }
+    try:
+        info["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        pass
+    try:
+        flags = open("/proc/cpuinfo").read()
+        info["avx512f"] = " avx512f " in flags
+    except OSError:
+        pass
+    return info
+
+
+def random_states(B, dtype, seed=0, spread=1.0):
+    """B initial states with the batch LAST: positions ~ N(0, spread), small random
+    velocities, attitudes exp(hat(w)) with |w| ~ 0.5 rad, small angular velocities."""
+    import jax.numpy as jnp
+
+    import geoquad_jax as gq
+
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(3, B)) * 0.3
+    th = np.linalg.norm(w, axis=0)
+    K = np.zeros((3, 3, B))
+    K[0, 1], K[0, 2], K[1, 2] = -w[2], w[1], -w[0]
+    K[1, 0], K[2, 0], K[2, 1] = w[2], -w[1], w[0]
+    a = np.where(th > 1e-8, np.sin(th) / np.maximum(th, 1e-12), 1.0)
+    b = np.where(th > 1e-8, (1 - np.cos(th)) / np.maximum(th, 1e-12) ** 2, 0.5)
+    R = np.eye(3)[..., None] + a * K + b * np.einsum("ijb,jkb->ikb", K, K)
+    x, v, om = rng.normal(size=(3, B)) * spread, rng.normal(size=(3, B)) * 0.1, rng.normal(size=(3, B)) * 0.1
+    if np.dtype(dtype) == np.float64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    return gq.State(x=jnp.asarray(x, dtype), v=jnp.asarray(v, dtype), R=jnp.asarray(R, dtype),
+                    omega=jnp.asarray(om, dtype))
+
+
+def run_child(args, env_extra=None, timeout=600):
+    """Run ``python -m benchmarks <args>`` in a fresh process (for XLA_FLAGS / peak memory);
+    returns the JSON it prints on its last stdout line."""
+    import json
+
+    env = dict(os.environ)
+    env.update(env_extra or {})
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    p = subprocess.run([sys.executable, "-m", "benchmarks", *args], capture_output=True, text=True, env=env,
+                       cwd=root, timeout=timeout)
+    if p.returncode != 0:
+        raise RuntimeError(f"child {args} failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def fmt(x, digits=3):
+    if x is None:
+        return "–"
+    if isinstance(x, str):
+        return x
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return str(x)
+    if x == 0:
+        return "0"
+    return f"{x:.{digits}g}"
+
+
+def md_table(headers, rows):
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(fmt(c) for c in r) + " |")
+    return "\n".join(out)
