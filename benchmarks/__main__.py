@@ -25,7 +25,8 @@ CONFIGS = {
     "quick": {"batches": [256, 4096], "steps": 50, "repeats": 2, "ref_batch": 4096, "n_variants": 0, "naive": False,
               "batches_2dev": [4096], "f64_2dev": False, "numpy_batches": [4096], "numpy_steps": 5,
               "cost_variants": False, "matmul_n": 1024, "copy_mb": 64, "grad_modes": [], "compile_batch": False,
-              "compile_t_final": 1.0, "rotorpy_batch": 1024, "rotorpy_steps": 5, "numpy_check": False},
+              "compile_t_final": 1.0, "rotorpy_batch": 1024, "rotorpy_steps": 5, "numpy_check": False,
+              "names": ["limits", "throughput", "numpy", "rotorpy"]},
     # the in-process smoke test: tiny, no child processes
     "tiny": {"batches": [64], "steps": 10, "repeats": 1, "ref_batch": 64, "n_variants": 0, "naive": False,
              "two_devices": False, "numpy_batches": [64], "numpy_steps": 2, "cost_batch": 64, "cost_variants": False,

@@ -1,7 +1,8 @@
 """geoquad-jax: geometric tracking control of a quadrotor on SE(3) (Lee, Leok & McClamroch 2010) in JAX."""
 
 from . import _so3 as so3
-from . import maneuvers
+from . import basin, certificates, maneuvers
+from ._batch import BatchFinal, simulate_batch
 from ._commands import MODE_NAMES, AttitudeCommand, Constant, PositionCommand, VelocityCommand, taylor
 from ._dynamics import StateDot, dynamics, mixer_matrix, saturate_wrench, thrusts_from_wrench, wrench_from_thrusts
 from ._integrators import INTEGRATORS
@@ -12,6 +13,7 @@ from ._types import (
     FLAG_BAD_INITIAL_R,
     FLAG_BAD_PARAMS,
     FLAG_HEADING_DEGENERATE,
+    FLAG_HEADING_NEAR_DEGENERATE,
     FLAG_NAMES,
     FLAG_NONFINITE,
     FLAG_THRUST_DEGENERATE,
@@ -30,6 +32,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "so3",
+    "basin",
+    "certificates",
     "maneuvers",
     "MODE_NAMES",
     "AttitudeCommand",
@@ -50,10 +54,13 @@ __all__ = [
     "closed_loop",
     "make_step",
     "simulate",
+    "simulate_batch",
+    "BatchFinal",
     "FLAG_ATTITUDE_THRUST_GUARD",
     "FLAG_BAD_INITIAL_R",
     "FLAG_BAD_PARAMS",
     "FLAG_HEADING_DEGENERATE",
+    "FLAG_HEADING_NEAR_DEGENERATE",
     "FLAG_NAMES",
     "FLAG_NONFINITE",
     "FLAG_THRUST_DEGENERATE",

@@ -19,8 +19,11 @@ Supported: element-wise ``lax`` primitives, the structural ones (broadcast, resh
 squeeze, slice, concatenate, stack, transpose, rev), reductions, ``dot_general``, nested
 ``jit`` / custom-derivative calls (inlined: differentiating the result differentiates
 the primal code) and ``cond`` / ``switch`` with an index that does not depend on the
-batch.  Anything else raises :class:`NotImplementedError`, and callers fall back to
-``jax.vmap``.
+batch.  Anything else raises :class:`Unsupported` (a ``NotImplementedError``);
+``simulate_batch`` then falls back to ``jax.vmap`` with a warning.
+
+``simulate_batch`` (below) is the public batched entry point built on it: chunks of the
+batch scanned over time one after the other, sharded over local devices.
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from ._types import FLAG_NONFINITE, ControlOutput, Gains, QuadParams, State
 from ._types import _pytree as _pytree_dc
 from ._validate import input_flags, validate_gains, validate_params, validate_time
 
-__all__ = ["simulate_batch", "BatchFinal", "soa_vmap", "Unsupported", "COMPILER_OPTIONS"]
+__all__ = ["simulate_batch", "BatchFinal", "soa_vmap", "soa_batch", "Unsupported", "COMPILER_OPTIONS"]
 
 
 class Unsupported(NotImplementedError):
@@ -171,16 +174,8 @@ def _eval(ctx, jaxpr, consts, args):
         if not eqn.primitive.multiple_results:
             outs = [outs]
         for v, o in zip(eqn.outvars, outs):
-            aval = v.aval
-            if _is_b(o) and hasattr(aval, "dtype"):
-                # keep the dtype the single-vehicle code had (weak-typed literals)
-                pass
             write(v, o)
     return [read(v) for v in jaxpr.outvars]
-
-
-def _sub_closed(p):
-    return p.jaxpr, p.consts
 
 
 def _eval_eqn(ctx, eqn, ins):
@@ -196,8 +191,6 @@ def _eval_eqn(ctx, eqn, ins):
         return _eval(ctx, j, (), ins)
     if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
         j = params.get("call_jaxpr", params.get("fun_jaxpr"))
-        nconsts = params.get("num_consts", 0) if name == "custom_vjp_call_jaxpr" else 0
-        del nconsts
         return _eval(ctx, j.jaxpr, j.consts, ins)
     if name in _ELEMENTWISE:
         if name == "optimization_barrier":
@@ -451,6 +444,25 @@ def barriered(fun, min_fanout: int, batch: int):
         flat = jax.tree_util.tree_leaves(args)
         outs = _eval_barriered(closed.jaxpr, closed.consts, flat, min_fanout, batch)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), outs)
+
+    return wrapped
+
+
+def soa_batch(fun, in_batched, min_fanout: int | None = None):
+    """:func:`soa_vmap` plus the materialization pass: the fast batched form of a
+    single-vehicle ``fun`` (e.g. the ``step`` of ``make_step``) for your own ``lax.scan``.
+
+    Jit the caller with ``jax.jit(..., compiler_options=COMPILER_OPTIONS)``; without those
+    options XLA:CPU deletes the barriers and uses its slow fusion emitters (NOTES.md).
+    """
+    mf = DEFAULT_MIN_FANOUT if min_fanout is None else min_fanout
+    f = soa_vmap(fun, in_batched)
+
+    def wrapped(*args):
+        sizes = {jnp.shape(leaf)[-1] for a, b in zip(args, in_batched) if b for leaf in jax.tree_util.tree_leaves(a)}
+        if len(sizes) != 1:
+            raise ValueError(f"batched arguments must share one batch size (last axis), got {sorted(sizes)}")
+        return barriered(f, mf, sizes.pop())(*args) if mf else f(*args)
 
     return wrapped
 
@@ -764,11 +776,16 @@ def simulate_batch(
             params = jax.tree_util.tree_map(padf, params)
         if gains_batched:
             gains = jax.tree_util.tree_map(padf, gains)
-    res = _simulate_batch(
-        s0, maneuver, params, gains, dt=float(dt), n_steps=n_steps, integrator=integrator, save_every=save_every,
-        motor_limit=motor_limit, outputs=outputs, layout=layout, pb=bool(params_batched), kb=bool(gains_batched),
-        chunk=chunk, devices=devs, min_fanout=min_fanout,
-    )
+    kw = dict(dt=float(dt), n_steps=n_steps, integrator=integrator, save_every=save_every, motor_limit=motor_limit,
+              outputs=outputs, pb=bool(params_batched), kb=bool(gains_batched), chunk=chunk, devices=devs,
+              min_fanout=min_fanout)
+    try:
+        res = _simulate_batch(s0, maneuver, params, gains, layout=layout, **kw)
+    except Unsupported as err:
+        import warnings
+
+        warnings.warn(f"simulate_batch: struct-of-arrays layout unavailable ({err}); using jax.vmap", stacklevel=2)
+        res = _simulate_batch(s0, maneuver, params, gains, layout="vmap", **kw)
     if pad:
         res = jax.tree_util.tree_map(lambda a: a[..., :B], res)
     return res

@@ -93,7 +93,16 @@ def _cast(tree, dtype):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), tree)
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"))
+# XLA:CPU's newer fusion emitters compile this graph ~25% slower with no run-time gain
+# (measured: benchmarks/NOTES.md); the option is ignored by other backends.
+_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"),
+    compiler_options=_COMPILER_OPTIONS,
+)
 def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit):
     dtype = jnp.result_type(s0.x)
     s0 = _cast(s0, dtype)
@@ -204,6 +213,9 @@ def simulate(
         if not motor_limit > 0:
             raise ValueError(f"motor_limit must be > 0, got {motor_limit}")
     _check_commands(maneuver)
+    # cast outside the jit: Python floats and arrays of another dtype would otherwise retrace
+    dtype = jnp.result_type(s0.x)
+    s0, params, gains = _cast(s0, dtype), _cast(params, dtype), _cast(gains, dtype)
     return _simulate(
         s0,
         maneuver,

@@ -29,6 +29,8 @@ __all__ = [
     "FLAG_NONFINITE",
     "FLAG_BAD_INITIAL_R",
     "FLAG_BAD_PARAMS",
+    "FLAG_HEADING_NEAR_DEGENERATE",
+    "HEADING_WARN_SIN",
     "FLAG_NAMES",
     "describe_flags",
 ]
@@ -42,6 +44,8 @@ FLAG_ATTITUDE_THRUST_GUARD = 4  # eq. (16) violated: |e3 . R e3| below the guard
 FLAG_NONFINITE = 8  # a state or command value is not finite
 FLAG_BAD_INITIAL_R = 16  # (batched input) initial R is not a rotation
 FLAG_BAD_PARAMS = 32  # (batched input) m <= 0 or J not symmetric positive definite
+FLAG_HEADING_NEAR_DEGENERATE = 64  # sin(b3c, b1d) < HEADING_WARN_SIN: eq. (36) exact but Omega_c ~ 1/sin is large
+HEADING_WARN_SIN = 0.05
 FLAG_NAMES = {
     FLAG_THRUST_DEGENERATE: "thrust direction degenerate (eq. 24/43)",
     FLAG_HEADING_DEGENERATE: "b1d parallel to b3c (eq. 36/52)",
@@ -49,6 +53,7 @@ FLAG_NAMES = {
     FLAG_NONFINITE: "non-finite state or command",
     FLAG_BAD_INITIAL_R: "initial R not in SO(3)",
     FLAG_BAD_PARAMS: "m <= 0 or J not SPD",
+    FLAG_HEADING_NEAR_DEGENERATE: f"b1d within asin({HEADING_WARN_SIN}) of b3c: Omega_c ~ 1/sin large (eq. 36/52)",
 }
 
 

@@ -74,6 +74,7 @@ def paper_section7(thrust="projected", heading_tol: float | None = SECTION7_HEAD
     )
 
 
-def hover(x=(0.0, 0.0, 0.0), b1d=(1.0, 0.0, 0.0)) -> Maneuver:
-    """Position mode holding a constant point with a constant heading."""
-    return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d)))], name="hover")
+def hover(x=(0.0, 0.0, 0.0), b1d=(1.0, 0.0, 0.0), heading_tol: float | None = None) -> Maneuver:
+    """Position mode holding a constant point with a constant heading (``heading_tol``: see
+    :class:`~geoquad_jax.PositionCommand`)."""
+    return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d), heading_tol=heading_tol))], name="hover")

@@ -416,6 +416,9 @@ def test_cli_and_figures(reference, tmp_path, capsys):
     assert cli.main(argv) == 2
     assert "resume" in capsys.readouterr().err
     assert cli.main(argv + ["--resume", "--no-plots"]) == 0
+    # a bad option value: a clear message, exit code 2, nothing computed
+    assert cli.main(["basin", "--samples", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "n_samples must be a positive integer" in capsys.readouterr().err
 
 
 def test_bad_config_errors():

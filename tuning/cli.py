@@ -80,7 +80,10 @@ def run(args):
           f"{args.mode}-mode gradients, {'certified' if args.certified else 'unconstrained'}, {dtype.__name__}")
     l0, rmse0 = evaluate(theta0, train, args.dt, weights)
     lv0, rmsev0 = evaluate(theta0, val, args.dt, weights)
-    res = tune(theta0, train, val, cfg, weights)
+    try:
+        res = tune(theta0, train, val, cfg, weights)
+    except ValueError as err:
+        raise SystemExit(f"geoquad tune: {err}") from err
     l1, rmse1 = evaluate(res.theta, train, args.dt, weights)
     lv1, rmsev1 = evaluate(res.theta, val, args.dt, weights)
     out = {
@@ -104,7 +107,8 @@ def run(args):
     m_start = float(C.prop3_certificate(k0, gq.QuadParams.paper(), psi1=args.psi1,
                                         B=res.config["B"], ev0_norm=res.config["ev0"]).margin)
     out["initial"]["margin"] = m_start
-    moved = (f" (start moved into the certified set: all gains x {res.config['start_scale']:.4g}, margin "
+    moved = (f" (start moved into the certified set: scaling '{res.config['start_scaling']}' by "
+             f"{res.config['start_scale']:.4g}, margin "
              f"{res.history['margin'][0]:.4g})" if res.config["start_scale"] != 1.0 else "")
     print(f"  Prop. 3 margin (psi1 = {args.psi1:g}, B = {res.config['B']:.4g}, ||e_v(0)|| = {res.config['ev0']:.3g}): "
           f"{m_start:.4g}{moved} -> {res.margin:.4g}")

@@ -101,7 +101,7 @@ def evaluate(theta, groups, dt=2.5e-3, weights=Weights(), integrator="rk4"):
 
 
 def _optimizer(cfg: TuneConfig):
-    sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(1, cfg.warmup), max(cfg.iterations, cfg.warmup + 1),
+    sched = optax.warmup_cosine_decay_schedule(0.1 * cfg.lr, cfg.lr, max(1, cfg.warmup), max(cfg.iterations, cfg.warmup + 1),
                                                end_value=0.1 * cfg.lr)
     base = optax.adam(sched) if cfg.optimizer == "adam" else optax.sgd(sched)
     return optax.chain(optax.clip_by_global_norm(cfg.clip), base)
@@ -133,14 +133,24 @@ def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), 
 
     theta = theta0
     margin0 = float(mfun(theta)[0])
-    start_scale = 1.0
+    start_scale, start_scaling = 1.0, None
     if cfg.certified and margin0 <= 0:
-        lam, _ = cert.certify_scale(theta_to_gains(theta), params_nom, psi1=cfg.psi1, B=B, ev0_norm=ev0,
-                                    scaling="all")
-        if not math.isfinite(lam):
-            raise ValueError("no common scale of the gains up to 1e12 satisfies Proposition 3 for this task")
-        start_scale = 1.05 * lam
-        theta = theta + math.log(start_scale)
+        # move the start into the certified set: all gains x lam if that works (it cannot when
+        # ||e_v(0)|| > 0: W12 then grows like kx ||e_v(0)||), else the attitude loop faster
+        for scaling in ("all", "bandwidth", "attitude"):
+            lam, _ = cert.certify_scale(theta_to_gains(theta), params_nom, psi1=cfg.psi1, B=B, ev0_norm=ev0,
+                                        scaling=scaling)
+            if math.isfinite(lam):
+                break
+        else:
+            raise ValueError(
+                f"no scaling of the gains up to 1e12 satisfies Proposition 3 for this task (psi1 = {cfg.psi1}, "
+                f"B = {B:.4g}, ||e_v(0)|| = {ev0:.3g})")
+        start_scale, start_scaling = 1.05 * lam, scaling
+        k = theta_to_gains(theta)
+        ks = cert._scaled(k, start_scale, scaling)
+        theta = theta + jnp.concatenate([jnp.broadcast_to(jnp.log(jnp.asarray(getattr(ks, n)) / jnp.asarray(getattr(k, n))),
+                                                          (theta.shape[0] // 4,)) for n in ("kx", "kv", "kR", "kOmega")])
         margin0 = float(mfun(theta)[0])
     m_ref = max(abs(margin0), 1e-12)
 
@@ -209,7 +219,8 @@ def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), 
     vl = evaluate(theta_best, val_groups, cfg.dt, weights, cfg.integrator)[0] if val_groups else float("nan")
     mb = float(mfun(jnp.asarray(theta_best))[0])
     cfgd = dict(cfg.__dict__)
-    cfgd.update({"B": B, "ev0": ev0, "start_scale": start_scale, "weights": weights.__dict__})
+    cfgd.update({"B": B, "ev0": ev0, "start_scale": start_scale, "start_scaling": start_scaling,
+                 "weights": weights.__dict__})
     return TuneResult(theta=theta_best, gains=gains_dict(theta_best), train_loss=tl, val_loss=vl, margin=mb,
                       history=hist, wall_s=time.time() - t_start, config=cfgd)
 

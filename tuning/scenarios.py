@@ -140,6 +140,7 @@ def section7_group(weight=1.0, robust=0.0, seed=0):
     P = _params_batch(1, robust, jax.random.PRNGKey(seed + 29))
     g = Group("section7", man, s0, P, 12.0, weight, ["section 7"])
     g.B = 1.01 * cert.required_B(man, gq.QuadParams.paper(), 12.0)
+    g.ev0 = float(np.linalg.norm(np.asarray(man.commands[0].sample(0.0).vd)))  # from rest: ||v_d(0)||
     return g
 
 

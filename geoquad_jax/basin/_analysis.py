@@ -75,15 +75,18 @@ def summarize(result, psi1=None, max_list: int = 20) -> dict:
     regions = certified_regions(cfg.mode, d["psi0"], d["eomega0"], cfg.lam_max, cfg.kR, cfg.psi1 if psi1 is None else psi1)
     reg = {}
     for name in REGIONS[cfg.mode]:
-        inside = np.asarray(regions[name]) & finite
-        outside = ~np.asarray(regions[name]) & finite
+        # certified counts include non-finite samples (a certified sample that goes non-finite
+        # is a failure to report); the fractions exclude them
+        inside = np.asarray(regions[name])
+        outside = ~inside & finite
         c_in = cls[inside]
         fail = inside & (cls != CONVERGED)
         fail_hard = inside & ((cls == DIVERGED) | (cls == NONFINITE))
         f_out, n_out = weighted_fraction(cls[outside] == CONVERGED, w[outside])
-        f_in, n_in = weighted_fraction(c_in == CONVERGED, w[inside])
+        f_in, n_in = weighted_fraction(c_in[c_in != NONFINITE] == CONVERGED, w[inside & finite])
         reg[name] = {
             "certified": int(inside.sum()),
+            "certified_nonfinite": int((c_in == NONFINITE).sum()),
             "certified_converged": int((c_in == CONVERGED).sum()),
             "certified_not_converged": int((c_in == NOT_CONVERGED).sum()),
             "certified_diverged": int((c_in == DIVERGED).sum()),
@@ -91,7 +94,7 @@ def summarize(result, psi1=None, max_list: int = 20) -> dict:
             "certified_diverged_or_nonfinite_indices": idx[fail_hard][:max_list].tolist(),
             "n_certified_failing": int(fail.sum()),
             "n_certified_diverged_or_nonfinite": int(fail_hard.sum()),
-            "certified_mass": weighted_fraction(inside[finite], w[finite])[0],
+            "certified_mass": weighted_fraction(inside, w)[0],
             "converged_fraction_inside": f_in,
             "outside": int(outside.sum()),
             "converged_fraction_outside": f_out,
@@ -180,6 +183,8 @@ def summary_table(result, psi1=None) -> str:
         lines.append(f"  non-finite sample indices (replay): {s['nonfinite_indices']}")
     hdr = f"  {'region':<12} {'certified':>9} {'mass':>7} {'conv':>7} {'not-yet':>7} {'div/nan':>7} {'outside':>8} {'conv.frac.outside':>18}"
     note = "Prop. 1 needs only kR, kOmega > 0" if s["mode"] == "attitude" else "gain conditions: see the last line"
+    if result.config.motor_limit is not None:
+        note += f"; motor limit {result.config.motor_limit:g} N: the propositions assume unsaturated inputs"
     lines.append(f"  certified regions (psi1 = {s['psi1']:g}; initial-condition tests; {note}):")
     lines.append(hdr)
     for name, r in s["regions"].items():

@@ -8,9 +8,14 @@ timestamps), and the JSON manifest, rewritten atomically after every chunk, list
 finished chunks with their SHA-256.  ``resume=True`` skips chunks whose file is present
 and intact, and refuses a folder whose stored config or chunk size differs.
 
-Devices: with ``jax.local_device_count() > 1`` each chunk's batch axis is split over the
-local devices with ``jax.shard_map`` on a 1-D mesh (no communication: samples are
-independent), so the results are those of one device.
+Devices: with ``jax.local_device_count() > 1`` each chunk's batch axis is split evenly
+over the local devices, one single-device executable per device, dispatched
+asynchronously so the devices run concurrently (no communication: samples are
+independent).  This gives bitwise the results of one device; an SPMD program
+(``shard_map`` / ``NamedSharding`` over a 1-D mesh) was tried and rounds differently on
+XLA:CPU in the last bits.  On each device the share runs as ``lax.map`` over
+``micro_batch``-sample ``vmap``s (cache-sized; 3-10x faster than one large ``vmap`` on a
+CPU), padded to whole micro-batches with the following sample indices.
 
 Processes: under ``jax.distributed.initialize(...)`` (or with explicit
 ``process_index``/``process_count``) process ``r`` of ``P`` takes the chunks ``i`` with
@@ -31,7 +36,6 @@ import time
 import warnings
 import zipfile
 from dataclasses import dataclass, field
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -105,7 +109,7 @@ def _versions() -> dict:
 _COMPILED: dict = {}
 
 
-def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batch: int = DEFAULT_MICRO):
+def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batch: int | None = None):
     """The compiled ``f(indices int32[padded]) -> dict of arrays`` for one chunk, cached.
 
     The chunk is split evenly over ``devices`` (default: all local devices); on each
@@ -115,8 +119,10 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
     """
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
+    if micro_batch is None:  # cache-sized vmaps on a CPU; one vmap per device elsewhere (GPU)
+        micro_batch = DEFAULT_MICRO if devices[0].platform == "cpu" else -(-chunk_size // nd)
     if isinstance(micro_batch, bool) or not isinstance(micro_batch, (int, np.integer)) or micro_batch <= 0:
-        raise ValueError(f"micro_batch must be a positive integer, got {micro_batch!r}")
+        raise ValueError(f"micro_batch must be a positive integer or None, got {micro_batch!r}")
     micro = int(-(-int(micro_batch) // PAD_MULTIPLE) * PAD_MULTIPLE)
     per_dev = int(math.ceil(chunk_size / nd / micro) * micro)
     padded = per_dev * nd
@@ -246,7 +252,7 @@ def run_study(
     process_index: int | None = None,
     process_count: int | None = None,
     max_chunks: int | None = None,
-    micro_batch: int = DEFAULT_MICRO,
+    micro_batch: int | None = None,
 ) -> StudyResult:
     """Run (or resume) a basin study.
 
@@ -263,7 +269,8 @@ def run_study(
       process_index, process_count: this process's share (chunks ``i % count == index``);
         default ``jax.process_index()``, ``jax.process_count()``.
       max_chunks: stop after computing this many chunks (for tests of interruption).
-      micro_batch: samples per vmap on one device (a compute detail; default 128).
+      micro_batch: samples per vmap on one device (a compute detail; default None: 128 on
+        CPU, the whole per-device share elsewhere).
 
     Returns a :class:`StudyResult` of the samples this process has (all of them with one
     process; use :func:`load_study` to gather a multi-process study).

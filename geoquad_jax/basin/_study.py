@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -34,7 +34,7 @@ import numpy as np
 from .._commands import MODE_NAMES, AttitudeCommand, Constant, VelocityCommand
 from .._maneuver import Maneuver, as_maneuver
 from .._simulate import make_step
-from .._types import Gains, QuadParams, State, _pytree
+from .._types import Gains, QuadParams, _pytree
 from .._validate import validate_gains, validate_params, validate_time
 from . import _sampling
 

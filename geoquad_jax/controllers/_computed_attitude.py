@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .. import _so3
-from .._types import FLAG_HEADING_DEGENERATE, FLAG_THRUST_DEGENERATE
+from .._types import FLAG_HEADING_DEGENERATE, FLAG_HEADING_NEAR_DEGENERATE, FLAG_THRUST_DEGENERATE, HEADING_WARN_SIN
 
 __all__ = ["computed_attitude", "rc_from_force", "rc_jet"]
 
@@ -93,7 +93,10 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
       (or ``R e2`` if that too is parallel) is projected instead, with zero derivatives,
       and ``FLAG_HEADING_DEGENERATE`` is set.
 
-    The values then stay finite and the sample is flagged, never a silent NaN.
+    The values then stay finite and the sample is flagged, never a silent NaN.  Short of
+    that, ``FLAG_HEADING_NEAR_DEGENERATE`` marks samples with sin(b3c, b1d) below
+    ``HEADING_WARN_SIN`` (0.05), where eq. (36) is still applied exactly but Omega_c, which
+    grows like 1/sin, is large: a run that diverges there says why.
     """
     dtype = A.dtype
     tol = _tol(dtype)
@@ -115,6 +118,7 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
         return _so3.safe_norm(c) <= htol * _so3.safe_norm(b)
 
     degH = parallel(b1d)
+    warnH = _so3.safe_norm(_so3.cross(b3c, b1d)) < HEADING_WARN_SIN * _so3.safe_norm(b1d)
     alt = jnp.where(parallel(_so3.mv(R, e1)), _so3.mv(R, e2), _so3.mv(R, e1))
     b1d = jnp.where(degH, alt, b1d)
     b1d_dot = jnp.where(degH, zero, b1d_dot)
@@ -123,5 +127,9 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
     Rc, Rc_dot, Rc_ddot = rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot)
     Omegac = _so3.vee(_so3.mm(Rc.T, Rc_dot))
     Omegac_dot = _so3.vee(_so3.mm(Rc.T, Rc_ddot))
-    flags = jnp.where(degA, FLAG_THRUST_DEGENERATE, 0) | jnp.where(degH, FLAG_HEADING_DEGENERATE, 0)
+    flags = (
+        jnp.where(degA, FLAG_THRUST_DEGENERATE, 0)
+        | jnp.where(degH, FLAG_HEADING_DEGENERATE, 0)
+        | jnp.where(warnH, FLAG_HEADING_NEAR_DEGENERATE, 0)
+    )
     return Rc, Omegac, Omegac_dot, flags.astype(jnp.int32)
