@@ -3,7 +3,7 @@
 ``all`` (< 10 min here) regenerates benchmarks/RESULTS.md, results.json and
 rate_vs_batch.png; ``quick`` (< 1 min) runs a reduced set (what CI smoke-tests) and writes
 into --out (default: a ``quick/`` folder next to this file).  ``<name>`` runs one benchmark:
-throughput, numpy, limits, gradient, compile, rotorpy.
+throughput, numpy, limits, gradient, compile, rotorpy, basin.
 """
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-NAMES = ("limits", "throughput", "numpy", "rotorpy", "gradient", "compile")
+NAMES = ("limits", "throughput", "numpy", "rotorpy", "gradient", "compile", "basin")
 
 CONFIGS = {
     "all": {"batches": [1, 64, 1024, 4096, 16384, 65536], "steps": 100, "repeats": 3, "ref_batch": 4096,
             "batches_2dev": [1024, 4096, 16384, 65536], "numpy_batches": [1024, 4096, 16384], "numpy_steps": 10,
             "grad_batch": 256, "grad_steps": 1000, "grad_modes": ["forward", "jvp", "grad_ckpt"],
-            "rotorpy_batch": 4096, "rotorpy_steps": 20},
+            "rotorpy_batch": 4096, "rotorpy_steps": 20, "basin_n": 4096, "basin_t_final": 5.0},
     "quick": {"batches": [256, 4096], "steps": 50, "repeats": 2, "ref_batch": 4096, "n_variants": 0, "naive": False,
               "batches_2dev": [4096], "f64_2dev": False, "numpy_batches": [4096], "numpy_steps": 5,
               "cost_variants": False, "matmul_n": 1024, "copy_mb": 64, "grad_modes": [], "compile_batch": False,
@@ -38,7 +38,8 @@ CONFIGS = {
 def _module(name):
     import importlib
 
-    mod = {"numpy": "numpy_baseline", "compile": "compile_time", "rotorpy": "rotorpy_peer"}.get(name, name)
+    mod = {"numpy": "numpy_baseline", "compile": "compile_time", "rotorpy": "rotorpy_peer",
+           "basin": "basin_study"}.get(name, name)
     return importlib.import_module(f"benchmarks.{mod}")
 
 
@@ -139,7 +140,8 @@ def write_results(results, cfg_name, out, argv):
         lines += ["## Summary: ours vs NumPy vs RotorPy vs the machine's limit", "", s, ""]
     titles = {"limits": "Machine limits and cost per vehicle-step", "throughput": "Throughput sweep",
               "numpy": "Vectorized NumPy baseline (same closed loop, exact feed-forward by hand)",
-              "rotorpy": "RotorPy", "gradient": "Gradient with respect to the gains", "compile": "Compile time"}
+              "rotorpy": "RotorPy", "gradient": "Gradient with respect to the gains", "compile": "Compile time",
+              "basin": "End-to-end basin study"}
     for name in NAMES:
         if name in results:
             lines += [f"## {titles[name]}", "", _module(name).table(results[name]), ""]

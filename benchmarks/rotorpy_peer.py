@@ -46,8 +46,8 @@ def run(cfg):
         idx = torch.arange(B)
         t0 = time.perf_counter()
         for _ in range(n_steps):
-            u = ctrl.update(0.0, state, flat, idx=idx)
-            state = vehicle.step(state, u, dt, idx=idx)
+            u = ctrl.update(0.0, state, flat, idxs=idx)
+            state = vehicle.step(state, u, dt, idxs=idx)
         t = time.perf_counter() - t0
         return {"skipped": False, "batch": B, "n_steps": n_steps, "rate": B * n_steps / t, "dtype": "float64",
                 "finite": bool(np.all(np.isfinite(state["x"].numpy())))}

@@ -39,7 +39,7 @@ from jax import lax
 
 from ._integrators import INTEGRATORS
 from ._maneuver import as_maneuver
-from ._simulate import Trajectory, _finite_state, make_step
+from ._simulate import Trajectory, _finite_state, make_step, top_level_jit
 from ._types import FLAG_NONFINITE, ControlOutput, Gains, QuadParams, State
 from ._types import _pytree as _pytree_dc
 from ._validate import input_flags, validate_gains, validate_params, validate_time
@@ -619,12 +619,6 @@ def _spec(a, batched):
     return P(*([None] * (jnp.ndim(a) - 1) + ["b"])) if batched else P()
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "outputs", "layout", "pb", "kb",
-                     "chunk", "devices", "min_fanout"),
-    compiler_options=COMPILER_OPTIONS,
-)
 def _simulate_batch(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, outputs, layout, pb,
                     kb, chunk, devices, min_fanout):
     dtype = jnp.result_type(s0.x)
@@ -649,6 +643,14 @@ def _simulate_batch(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, 
     f = jax.shard_map(lambda s, m, pp, kk: _local_run(s, m, pp, kk, **kw), mesh=mesh, in_specs=specs_in,
                       out_specs=specs_out, check_vma=False)
     return f(s0, maneuver, p, k)
+
+
+_simulate_batch = top_level_jit(
+    _simulate_batch,
+    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "outputs", "layout", "pb", "kb",
+                     "chunk", "devices", "min_fanout"),
+    compiler_options=COMPILER_OPTIONS,
+)
 
 
 def _check_batched_tree(tree, name, single_check, B=None):

@@ -98,11 +98,33 @@ def _cast(tree, dtype):
 _COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"),
-    compiler_options=_COMPILER_OPTIONS,
-)
+def top_level_jit(fun, static_argnames, compiler_options):
+    """``jax.jit(fun)`` with ``compiler_options`` when called at top level.
+
+    JAX accepts ``compiler_options`` only on a top-level jit; under an enclosing trace
+    (``jax.vmap``, ``jax.grad``, a user's ``jax.jit``) the same function runs as a plain nested
+    jit, without the options (they only tune XLA:CPU's compile time and speed, never results).
+    """
+    top = jax.jit(fun, static_argnames=static_argnames, compiler_options=compiler_options)
+    nested = jax.jit(fun, static_argnames=static_argnames)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(args)):
+            return nested(*args, **kwargs)
+        try:
+            return top(*args, **kwargs)
+        except ValueError as err:  # inside a trace whose arguments are all constants
+            if "compiler_options" not in str(err):
+                raise
+            return nested(*args, **kwargs)
+
+    call.top, call.nested = top, nested
+    call._cache_size = top._cache_size  # compilations of the top-level program (tests count them)
+    call.lower = top.lower
+    return call
+
+
 def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit):
     dtype = jnp.result_type(s0.x)
     s0 = _cast(s0, dtype)
@@ -172,6 +194,13 @@ def _check_commands(maneuver: Maneuver):
                 raise ValueError(
                     f"the command of segment {i} ({type(c).__name__}) is not finite at t = {seg.t_start}: {name} = {a}"
                 )
+
+
+_simulate = top_level_jit(
+    _simulate,
+    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"),
+    compiler_options=_COMPILER_OPTIONS,
+)
 
 
 def simulate(

@@ -40,7 +40,6 @@ the minimum over the axes of each of kx, kv, kR, kOmega: a heuristic evaluation,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import jax

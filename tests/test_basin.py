@@ -536,3 +536,25 @@ def test_summary_on_hand_made_results():
     assert "do NOT hold" in basin.summary_table(basin.StudyResult(config=cfg, data=d))
     lo, hi = basin.wilson_interval(0.5, 100)
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
+
+
+def test_struct_of_arrays_study_equals_vmap_of_single_sample(small_cfg):
+    """The study runs the single-sample rollout batched struct-of-arrays (make_chunk_fn);
+    in float64 it must equal jax.vmap of the readable single-sample function to 1e-10."""
+    from geoquad_jax.basin import _study
+
+    cfg = small_cfg.replace(dtype="float64")
+    p, k = _study.cast_params(cfg)
+    idx = jnp.arange(16, dtype=jnp.int32)
+    soa = jax.jit(_study.make_chunk_fn(cfg, layout="soa"))(idx, p, k)
+    ref = jax.jit(jax.vmap(_study.make_sample_fn(cfg), in_axes=(0, None, None)))(idx, p, k)
+    assert sorted(soa) == sorted(ref)
+    for name, want in ref.items():
+        got, want = np.asarray(soa[name]), np.asarray(want)
+        assert got.shape == want.shape, name
+        if want.dtype.kind == "f":
+            fin = np.isfinite(want)
+            np.testing.assert_array_equal(np.isfinite(got), fin, err_msg=name)
+            np.testing.assert_allclose(got[fin], want[fin], rtol=1e-10, atol=1e-12, err_msg=name)
+        else:
+            np.testing.assert_array_equal(got, want, err_msg=name)

@@ -126,6 +126,15 @@ def test_grad_matches_central_differences():
         assert abs(float(g[i] - fd)) <= 1e-6 * max(abs(float(fd)), 1e-8) + 1e-10, (i, g[i], fd)
 
 
+def test_simulate_inside_a_user_jit_matches_top_level():
+    # compiler options apply only at top level; nested (constant or traced arguments) must work too
+    top = gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
+    const = jax.jit(lambda: gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0).state.x)()
+    traced = jax.jit(lambda s: gq.simulate(s, HOVER, P, K, dt=5e-3, t_final=1.0).state.x)(S_TILT)
+    np.testing.assert_allclose(const, top.state.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(traced, top.state.x, rtol=0, atol=1e-12)
+
+
 def test_grad_wrt_state_and_params_finite_from_near_pi():
     s = S_TILT.replace(R=so3.exp(jnp.asarray([0.0, 0.0, np.pi - 1e-3])))
 

@@ -4,7 +4,6 @@ near-180 deg attitude, loss decrease, certified mode stays certified.
 Short horizons and the Euler integrator keep compile time low; the identities tested do not
 depend on the integrator."""
 
-import math
 
 import jax
 import jax.numpy as jnp

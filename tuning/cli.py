@@ -4,7 +4,7 @@ Examples::
 
     geoquad tune --task circle --speed 2 --iterations 200 --out runs/circle2
     geoquad tune --task difftune --per-axis --iterations 100 --out runs/difftune
-    geoquad tune --task hover --certified --out runs/hover_cert
+    geoquad tune --task hover --max-deg 30 --certified --psi1 0.15 --dt 5e-4 --t-final 2 --out runs/hover_cert
     geoquad tune --task circle --speed 2 --es --out runs/circle2_es   # also run the ES baseline
 """
 

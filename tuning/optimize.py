@@ -6,9 +6,10 @@ iterations, stops early after ``patience`` evaluations without improvement, and 
 best parameters by validation loss.
 
 Certified mode keeps Proposition 3's margin (``geoquad_jax.certificates``) positive: the start
-is moved into the certified set (all gains scaled by the factor that
-:func:`~geoquad_jax.certificates.certify_scale` finds, times 1.05, if it is not certified
-already), the objective adds a log barrier ``-mu log(margin / margin0)``, and any step whose
+is moved into the certified set if it is not certified already (1.05 times the factor that
+:func:`~geoquad_jax.certificates.certify_scale` finds, for the first of the scalings "all",
+"bandwidth", "attitude" that certifies at all), the objective adds a log barrier
+``-mu log(margin)``, and any step whose
 margin is not positive is halved back toward the last certified point (up to 30 times, then
 rejected), so every iterate, and the returned set, is certified.
 
@@ -152,7 +153,6 @@ def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), 
         theta = theta + jnp.concatenate([jnp.broadcast_to(jnp.log(jnp.asarray(getattr(ks, n)) / jnp.asarray(getattr(k, n))),
                                                           (theta.shape[0] // 4,)) for n in ("kx", "kv", "kR", "kOmega")])
         margin0 = float(mfun(theta)[0])
-    m_ref = max(abs(margin0), 1e-12)
 
     opt = _optimizer(cfg)
     state = opt.init(theta)

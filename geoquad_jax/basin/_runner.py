@@ -14,8 +14,10 @@ asynchronously so the devices run concurrently (no communication: samples are
 independent).  This gives bitwise the results of one device; an SPMD program
 (``shard_map`` / ``NamedSharding`` over a 1-D mesh) was tried and rounds differently on
 XLA:CPU in the last bits.  On each device the share runs as ``lax.map`` over
-``micro_batch``-sample ``vmap``s (cache-sized; 3-10x faster than one large ``vmap`` on a
-CPU), padded to whole micro-batches with the following sample indices.
+blocks of ``micro_batch`` samples, each block one ``lax.scan`` over time of the
+single-sample step batched struct-of-arrays (``geoquad_jax._batch.soa_batch``: the batch is
+the last axis of every component, so each of the step's scalar operations is one flat
+vector loop); blocks are padded with the following sample indices.
 
 Processes: under ``jax.distributed.initialize(...)`` (or with explicit
 ``process_index``/``process_count``) process ``r`` of ``P`` takes the chunks ``i`` with
@@ -43,12 +45,12 @@ import numpy as np
 
 from . import _study
 from ._sampling import PAD_MULTIPLE
-from ._study import BasinConfig, classify, make_sample_fn
+from ._study import BasinConfig, classify
 
 __all__ = ["StudyResult", "run_study", "load_study", "compile_chunk", "sample_trajectories", "DEFAULT_CHUNK", "DEFAULT_MICRO"]
 
 DEFAULT_CHUNK = 4096
-DEFAULT_MICRO = 128  # samples per vmap on one device (cache-sized on a CPU)
+DEFAULT_MICRO = 4096  # samples per time scan on one device (cache-sized on a CPU; benchmarks/NOTES.md)
 MANIFEST_VERSION = 1
 
 # ------------------------------------------------------------------------------------------
@@ -113,16 +115,21 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
     """The compiled ``f(indices int32[padded]) -> dict of arrays`` for one chunk, cached.
 
     The chunk is split evenly over ``devices`` (default: all local devices); on each
-    device it runs as a ``lax.map`` over micro-batches of ``micro_batch`` samples (a
-    ``vmap`` each: small enough for the intermediates to stay in cache on a CPU), padded
-    with the following sample indices.  Returns ``(f, padded_size)``.
+    device it runs as a ``lax.map`` over blocks of ``micro_batch`` samples (default
+    :data:`DEFAULT_MICRO`, at most the device's share), each block ONE ``lax.scan`` over
+    time of the struct-of-arrays batched step (:func:`geoquad_jax.basin.make_chunk_fn`,
+    the batch as the last axis; ``simulate_batch``'s layout), padded with the following
+    sample indices.  Falls back to ``jax.vmap`` (with a warning) if the struct-of-arrays
+    transformation meets an unsupported primitive.  Returns ``(f, padded_size)``.
     """
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
-    if micro_batch is None:  # cache-sized vmaps on a CPU; one vmap per device elsewhere (GPU)
-        micro_batch = DEFAULT_MICRO if devices[0].platform == "cpu" else -(-chunk_size // nd)
+    share = -(-chunk_size // nd)
+    if micro_batch is None:  # cache-sized blocks on a CPU; the whole per-device share elsewhere (GPU)
+        micro_batch = min(DEFAULT_MICRO, share) if devices[0].platform == "cpu" else share
     if isinstance(micro_batch, bool) or not isinstance(micro_batch, (int, np.integer)) or micro_batch <= 0:
         raise ValueError(f"micro_batch must be a positive integer or None, got {micro_batch!r}")
+    # whole vector loops: XLA:CPU's scalar remainder loop may round differently
     micro = int(-(-int(micro_batch) // PAD_MULTIPLE) * PAD_MULTIPLE)
     per_dev = int(math.ceil(chunk_size / nd / micro) * micro)
     padded = per_dev * nd
@@ -133,31 +140,45 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
         return _COMPILED[key]
     if config.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ValueError("dtype='float64' needs jax_enable_x64 (jax.config.update('jax_enable_x64', True), or --x64)")
-    fn = make_sample_fn(config)
-    p, k = _study.cast_params(config)
-    vfn = jax.vmap(fn, in_axes=(0, None, None))
+    from .._batch import COMPILER_OPTIONS, Unsupported
 
-    def batched(idx, p, k):
-        blocks = idx.reshape(per_dev // micro, micro)
-        out = jax.lax.map(lambda b: vfn(b, p, k), blocks)
-        return jax.tree_util.tree_map(lambda a: a.reshape((per_dev,) + a.shape[2:]), out)
+    p, k = _study.cast_params(config)
+
+    def make_batched(layout):
+        fn = _study.make_chunk_fn(config, layout=layout)
+
+        def batched(idx, p, k):
+            if per_dev == micro:
+                return fn(idx, p, k)
+            blocks = idx.reshape(per_dev // micro, micro)
+            out = jax.lax.map(lambda b: fn(b, p, k), blocks)
+            return jax.tree_util.tree_map(lambda a: a.reshape((per_dev,) + a.shape[2:]), out)
+
+        return batched
 
     # One single-device executable per device, dispatched asynchronously (the devices run
     # concurrently): the same program as on one device, so bitwise the same results.
     # (A shard_map/SPMD program over a multi-device mesh rounds differently on XLA:CPU.)
     from concurrent.futures import ThreadPoolExecutor
 
-    def build(dev):
+    def build(dev, batched):
         sh = jax.sharding.SingleDeviceSharding(dev)
         pk = jax.device_put((p, k), sh)
         spec = jax.ShapeDtypeStruct((per_dev,), jnp.int32, sharding=sh)
-        return sh, pk, jax.jit(batched).lower(spec, *pk).compile()
+        return sh, pk, jax.jit(batched, compiler_options=COMPILER_OPTIONS).lower(spec, *pk).compile()
 
-    if nd == 1:
-        parts = [build(devices[0])]
-    else:
+    def build_all(layout):
+        batched = make_batched(layout)
+        if nd == 1:
+            return [build(devices[0], batched)]
         with ThreadPoolExecutor(max_workers=nd) as ex:
-            parts = list(ex.map(build, devices))
+            return list(ex.map(lambda d: build(d, batched), devices))
+
+    try:
+        parts = build_all("soa")
+    except Unsupported as err:
+        warnings.warn(f"basin: struct-of-arrays layout unavailable ({err}); using jax.vmap", stacklevel=2)
+        parts = build_all("vmap")
 
     def run(indices):
         a = np.asarray(indices, np.int32)
@@ -269,8 +290,8 @@ def run_study(
       process_index, process_count: this process's share (chunks ``i % count == index``);
         default ``jax.process_index()``, ``jax.process_count()``.
       max_chunks: stop after computing this many chunks (for tests of interruption).
-      micro_batch: samples per vmap on one device (a compute detail; default None: 128 on
-        CPU, the whole per-device share elsewhere).
+      micro_batch: samples per block on one device (a compute detail; default None:
+        min(4096, the per-device share) on CPU, the whole per-device share elsewhere).
 
     Returns a :class:`StudyResult` of the samples this process has (all of them with one
     process; use :func:`load_study` to gather a multi-process study).

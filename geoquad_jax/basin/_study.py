@@ -54,6 +54,8 @@ __all__ = [
     "summarize_errors",
     "classify",
     "default_command",
+    "make_sample_fn",
+    "make_chunk_fn",
 ]
 
 MODES = ("attitude", "position", "velocity")
@@ -467,12 +469,11 @@ def _errors(out, s, finite) -> StepErrors:
     )
 
 
-def make_sample_fn(config: BasinConfig):
-    """``fn(index, params, gains) -> dict`` of per-sample results (single sample; vmap it).
-
-    Samples the initial condition of global ``index`` and scans ``make_step`` over
-    ``n_steps`` with the summary carry.
-    """
+def _pieces(config: BasinConfig):
+    """The single-sample parts of a study rollout, shared by :func:`make_sample_fn` and
+    :func:`make_chunk_fn`: ``init(index, p, k) -> (ic, out0)``, ``body(s, summ, n, p, k) ->
+    (s, summ)`` (one step of ``make_step`` with the summary update and the freeze) and
+    ``final(s, summ, p, k) -> (summ, errors at t_final)``."""
     cfg = config
     dtype = cfg.jnp_dtype
     man = cfg.command
@@ -483,58 +484,128 @@ def make_sample_fn(config: BasinConfig):
     skw = cfg.sampling_kwargs()
     seed = cfg.seed
 
-    def fn(index, p, k):
+    def init(index, p, k):
         key = jax.random.key(seed)
         ic = _sampling.sample_one(key, index, **skw)
-        s0 = ic.state
         t0 = jnp.zeros((), dtype)
-        out0 = man.control(s0, t0, man.segment_index(jnp.asarray(0, jnp.int32), cfg.dt), p, k)
+        out0 = man.control(ic.state, t0, man.segment_index(jnp.asarray(0, jnp.int32), cfg.dt), p, k)
+        return ic, out0
 
-        def body(carry, n):
-            s, summ = carry
-            s_next, out, _, _ = step(s, n, p, k)
-            finite = _finite_tree((out.f, out.M, out.Psi, out.eOmega, out.ex, out.ev)) & _finite_tree(s_next)
-            summ = summary_update(summ, _errors(out, s, finite), n, tol, div, tracks)
-            frz = summ.frozen
-            s = jax.tree_util.tree_map(lambda a, b: jnp.where(frz, a, b), s, s_next)
-            return (s, summ), None
+    def body(s, summ, n, p, k):
+        s_next, out, _, _ = step(s, n, p, k)
+        finite = _finite_tree((out.f, out.M, out.Psi, out.eOmega, out.ex, out.ev)) & _finite_tree(s_next)
+        summ = summary_update(summ, _errors(out, s, finite), n, tol, div, tracks)
+        frz = summ.frozen
+        s = jax.tree_util.tree_map(lambda a, b: jnp.where(frz, a, b), s, s_next)
+        return s, summ
 
-        (sN, summ), _ = jax.lax.scan(body, (s0, summary_init(dtype)), jnp.arange(n_steps, dtype=jnp.int32))
+    def final(sN, summ, p, k):
         nN = jnp.asarray(n_steps, jnp.int32)
         tN = jnp.asarray(n_steps, dtype) * jnp.asarray(cfg.dt, dtype)
         outN = man.control(sN, tN, man.segment_index(nN - 1, cfg.dt), p, k)
         eN = _errors(outN, sN, _finite_tree((outN.f, outN.M, outN.Psi, outN.eOmega, outN.ex, outN.ev)))
-        summ = summary_update(summ, eN, nN, tol, div, tracks)
-        nrm = lambda a: jnp.sqrt(jnp.sum(a * a))  # noqa: E731
-        return dict(
-            index=ic.index,
-            theta0=ic.theta,
-            axis0=ic.axis,
-            omega0=ic.omega_norm,
-            weight=ic.weight,
-            stratum=ic.stratum,
-            x0=s0.x,
-            v0=s0.v,
-            psi0=out0.Psi,
-            eomega0=nrm(out0.eOmega),
-            ex0=nrm(out0.ex),
-            ev0=nrm(out0.ev),
-            flags0=out0.flags,
-            last_bad=summ.last_bad,
-            max_psi=summ.max_psi,
-            max_eomega=summ.max_eomega,
-            max_ex=summ.max_ex,
-            max_ev=summ.max_ev,
-            final_psi=eN.psi,
-            final_eomega=eN.eomega,
-            final_ex=eN.ex,
-            final_ev=eN.ev,
-            final_omega=eN.omega,
-            diverged=summ.diverged,
-            nonfinite=summ.nonfinite,
-            stop_step=summ.stop_step,
-            flags=summ.flags,
-        )
+        return summary_update(summ, eN, nN, tol, div, tracks), eN
+
+    return init, body, final
+
+
+def _results(ic, out0, summ, eN, nrm) -> dict:
+    return dict(
+        index=ic.index,
+        theta0=ic.theta,
+        axis0=ic.axis,
+        omega0=ic.omega_norm,
+        weight=ic.weight,
+        stratum=ic.stratum,
+        x0=ic.state.x,
+        v0=ic.state.v,
+        psi0=out0.Psi,
+        eomega0=nrm(out0.eOmega),
+        ex0=nrm(out0.ex),
+        ev0=nrm(out0.ev),
+        flags0=out0.flags,
+        last_bad=summ.last_bad,
+        max_psi=summ.max_psi,
+        max_eomega=summ.max_eomega,
+        max_ex=summ.max_ex,
+        max_ev=summ.max_ev,
+        final_psi=eN.psi,
+        final_eomega=eN.eomega,
+        final_ex=eN.ex,
+        final_ev=eN.ev,
+        final_omega=eN.omega,
+        diverged=summ.diverged,
+        nonfinite=summ.nonfinite,
+        stop_step=summ.stop_step,
+        flags=summ.flags,
+    )
+
+
+def make_sample_fn(config: BasinConfig):
+    """``fn(index, params, gains) -> dict`` of per-sample results (single sample; vmap it).
+
+    Samples the initial condition of global ``index`` and scans ``make_step`` over
+    ``n_steps`` with the summary carry.  (The study itself runs :func:`make_chunk_fn`,
+    the same equations batched struct-of-arrays.)
+    """
+    init, body, final = _pieces(config)
+    dtype = config.jnp_dtype
+    n_steps = config.n_steps
+
+    def fn(index, p, k):
+        ic, out0 = init(index, p, k)
+
+        def scan_body(carry, n):
+            return body(*carry, n, p, k), None
+
+        (sN, summ), _ = jax.lax.scan(scan_body, (ic.state, summary_init(dtype)), jnp.arange(n_steps, dtype=jnp.int32))
+        summ, eN = final(sN, summ, p, k)
+        return _results(ic, out0, summ, eN, lambda a: jnp.sqrt(jnp.sum(a * a)))
+
+    return fn
+
+
+def make_chunk_fn(config: BasinConfig, layout: str = "soa", min_fanout: int | None = None):
+    """``fn(indices int32[B], params, gains) -> dict`` of per-sample results (leading axis =
+    sample): the study's rollout for a batch, the same equations as :func:`make_sample_fn`.
+
+    The initial conditions are sampled per index (``jax.vmap``), then ONE ``lax.scan`` over
+    the time steps carries the batch with the batch as the LAST axis of every leaf; its body
+    is the single-sample step + summary update + freeze of ``make_step`` batched by
+    ``geoquad_jax._batch.soa_batch`` (``layout="soa"``: struct-of-arrays, each component a
+    flat ``(B,)`` array; ``"vmap"``: plain ``jax.vmap(in_axes=-1, out_axes=-1)``).  Jit the
+    caller with ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` (without them
+    XLA:CPU deletes the materialization barriers and uses its slow fusion emitters).
+    Raises ``geoquad_jax._batch.Unsupported`` at trace time if ``"soa"`` meets a primitive
+    it cannot batch.
+    """
+    from .._batch import soa_batch
+
+    if layout not in ("soa", "vmap"):
+        raise ValueError(f"layout must be 'soa' or 'vmap', got {layout!r}")
+    init, body, final = _pieces(config)
+    dtype = config.jnp_dtype
+    n_steps = config.n_steps
+    vinit = jax.vmap(init, in_axes=(0, None, None), out_axes=-1)
+    vfinal = jax.vmap(final, in_axes=(-1, -1, None, None), out_axes=-1)
+    if layout == "soa":
+        vbody = soa_batch(body, (True, True, False, False, False), min_fanout=min_fanout)
+    else:
+        vbody = jax.vmap(body, in_axes=(-1, -1, None, None, None), out_axes=-1)
+
+    def fn(indices, p, k):
+        B = indices.shape[0]
+        ic, out0 = vinit(indices, p, k)
+        summ0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,)), summary_init(dtype))
+
+        def scan_body(carry, n):
+            return vbody(*carry, n, p, k), None
+
+        (sN, summ), _ = jax.lax.scan(scan_body, (ic.state, summ0), jnp.arange(n_steps, dtype=jnp.int32))
+        summ, eN = vfinal(sN, summ, p, k)
+        nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
+        res = _results(ic, out0, summ, eN, nrm)
+        return {name: jnp.moveaxis(a, -1, 0) if jnp.ndim(a) > 1 else a for name, a in res.items()}
 
     return fn
 
