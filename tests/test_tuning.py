@@ -93,3 +93,25 @@ def test_certified_mode_never_returns_negative_margin():
     assert res.margin > 0
     assert min(res.history["margin"]) > 0
     assert res.config["start_scale"] > 1  # the paper's gains were moved into the certified set
+
+
+def test_cli_tune_writes_results_and_figures(tmp_path, capsys):
+    """`geoquad tune` end to end on a tiny hover task (with the ES baseline): the tuned training
+    loss is not above the initial one, the ES ran at the same rollout budget, files written."""
+    import json
+
+    from geoquad_jax.cli import main
+
+    out = str(tmp_path / "tune")
+    with pytest.raises(SystemExit, match="iterations"):
+        main(["tune", "--iterations", "0", "--out", out])
+    rc = main(["tune", "--task", "hover", "--hover-n", "2", "--max-deg", "120", "--t-final", "0.2", "--dt", "0.01",
+               "--iterations", "4", "--lr", "0.2", "--es", "--out", out])
+    assert rc == 0
+    r = json.load(open(f"{out}/result.json"))
+    assert r["tuned"]["train_loss"] <= r["initial"]["train_loss"]
+    assert all(np.all(np.asarray(v) > 0) for v in r["tuned"]["gains"].values())
+    assert r["es"]["budget_rollouts"] == r["history"]["rollouts"][-1] == 2 * len(r["history"]["iter"])
+    for name in ("loss.png", "gains.png", "tracking_heldout.png", "grad_vs_es.png"):
+        assert (tmp_path / "tune" / name).stat().st_size > 1000, name
+    assert "ES baseline" in capsys.readouterr().out
