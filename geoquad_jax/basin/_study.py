@@ -493,7 +493,11 @@ def _pieces(config: BasinConfig):
 
     def body(s, summ, n, p, k):
         s_next, out, _, _ = step(s, n, p, k)
-        finite = _finite_tree((out.f, out.M, out.Psi, out.eOmega, out.ex, out.ev)) & _finite_tree(s_next)
+        # A non-finite f or M makes s_next non-finite in the same step (they drive eqs. 2-5),
+        # and summary_update checks Psi, |e_Omega|, |e_x|, |e_v| itself; so s_next is the only
+        # extra check.  (Checking out's leaves too cost ~20 % of the study's run time: each
+        # check adds a use, so the struct-of-arrays pass materializes the value.)
+        finite = _finite_tree(s_next)
         summ = summary_update(summ, _errors(out, s, finite), n, tol, div, tracks)
         frz = summ.frozen
         s = jax.tree_util.tree_map(lambda a, b: jnp.where(frz, a, b), s, s_next)
