@@ -103,7 +103,8 @@ def top_level_jit(fun, static_argnames, compiler_options):
 
     JAX accepts ``compiler_options`` only on a top-level jit; under an enclosing trace
     (``jax.vmap``, ``jax.grad``, a user's ``jax.jit``) the same function runs as a plain nested
-    jit, without the options (they only tune XLA:CPU's compile time and speed, never results).
+    jit, without the options (they tune XLA:CPU's compile time and speed; results agree to
+    rounding, and nested batched rollouts run slower).
     """
     top = jax.jit(fun, static_argnames=static_argnames, compiler_options=compiler_options)
     nested = jax.jit(fun, static_argnames=static_argnames)

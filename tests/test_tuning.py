@@ -60,6 +60,28 @@ def test_jacfwd_equals_jacrev(task):
     np.testing.assert_allclose(np.asarray(grad), np.asarray(task["grad"]), rtol=1e-9, atol=1e-12)
 
 
+def test_struct_of_arrays_loss_equals_vmap(task):
+    """The tuner's default layout batches the single-instance step struct-of-arrays; in float64
+    its loss, per-instance aux and forward-mode gradient equal the plain vmap layout's."""
+    f_v = L.make_task_loss(task["groups"], DT, L.Weights(), integrator=INTEG, layout="vmap")
+    val, grad, aux = jax.jit(L.make_value_and_grad(f_v, "forward"))(task["theta"], task["data"])
+    np.testing.assert_allclose(task["val"], val, rtol=1e-10)
+    np.testing.assert_allclose(task["grad"], grad, rtol=1e-9, atol=1e-14)
+    for name in aux:
+        np.testing.assert_allclose(task["aux"][name], aux[name], rtol=1e-10, err_msg=name)
+    with pytest.raises(ValueError, match="layout"):
+        L.make_task_loss(task["groups"], DT, layout="aos")
+
+
+def test_auto_grad_mode_rule():
+    assert O.resolve_grad_mode("auto", 4, 10_000) == "forward"
+    assert O.resolve_grad_mode("auto", 12, 3) == "forward"
+    assert O.resolve_grad_mode("auto", 12, 256) == "reverse"
+    assert O.resolve_grad_mode("forward", 12, 256) == "forward"
+    with pytest.raises(ValueError, match="grad_mode"):
+        O.resolve_grad_mode("sideways", 4, 1)
+
+
 def test_theta_gain_maps():
     k = gq.Gains(jnp.array([1.0, 2.0, 3.0]), 4.0, 5.0, jnp.array([6.0, 7.0, 8.0]))
     th = L.gains_to_theta(k, per_axis=True)

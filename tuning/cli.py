@@ -30,7 +30,9 @@ def add_parser(subparsers):
     p.add_argument("--certified", action="store_true", help="keep the Proposition 3 margin positive")
     p.add_argument("--psi1", type=float, default=0.5, help="psi1 of Proposition 3 for --certified (default 0.5)")
     p.add_argument("--per-axis", action="store_true", help="12 per-axis gains instead of 4 scalars")
-    p.add_argument("--mode", choices=("forward", "reverse"), default="forward", help="gradient mode (default forward)")
+    p.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
+                   help="gradient mode (default auto: reverse for 12 gains over >= 64 rollouts, else forward; "
+                        "the measured faster one)")
     p.add_argument("--dt", type=float, default=2.5e-3)
     p.add_argument("--t-final", type=float, default=None, help="override the task horizon [s]")
     p.add_argument("--robust", type=float, default=0.0, help="draw m and J within +-this fraction (e.g. 0.2)")
@@ -54,7 +56,7 @@ def run(args):
 
     from . import figures
     from .loss import Weights, gains_to_theta
-    from .optimize import TuneConfig, es_search, evaluate, prop3_hypotheses, tune
+    from .optimize import TuneConfig, es_search, evaluate, prop3_hypotheses, resolve_grad_mode, tune
     from .scenarios import make_task
 
     if args.iterations < 1:
@@ -77,7 +79,7 @@ def run(args):
                      certified=args.certified, psi1=args.psi1, patience=args.patience, seed=args.seed)
     print(f"geoquad tune: task {args.task}, {sum(g.size for g in train)} training rollouts of "
           f"{', '.join(f'{g.t_final:g} s' for g in train)} at dt = {args.dt:g}, {theta0.shape[0]} log-gains, "
-          f"{args.mode}-mode gradients, {'certified' if args.certified else 'unconstrained'}, {dtype.__name__}")
+          f"{resolve_grad_mode(args.mode, theta0.shape[0], sum(g.size for g in train))}-mode gradients, {'certified' if args.certified else 'unconstrained'}, {dtype.__name__}")
     l0, rmse0 = evaluate(theta0, train, args.dt, weights)
     lv0, rmsev0 = evaluate(theta0, val, args.dt, weights)
     try:
@@ -88,7 +90,7 @@ def run(args):
     lv1, rmsev1 = evaluate(res.theta, val, args.dt, weights)
     out = {
         "task": args.task, "speeds": args.speed, "per_axis": per_axis, "certified": args.certified,
-        "grad_mode": args.mode, "dtype": dtype.__name__, "iterations_run": len(res.history["iter"]),
+        "grad_mode": res.config["grad_mode_used"], "dtype": dtype.__name__, "iterations_run": len(res.history["iter"]),
         "wall_s": res.wall_s,
         "initial": {"gains": {n: np.asarray(getattr(k0, n)).tolist() for n in ("kx", "kv", "kR", "kOmega")},
                     "train_loss": l0, "val_loss": lv0, "train_rmse": rmse0, "val_rmse": rmsev0,

@@ -70,48 +70,97 @@ def gains_to_theta(k: gq.Gains, per_axis: bool = False, dtype=None):
     return jnp.concatenate(vals)
 
 
-def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
-    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, (sum ||e_x||^2 / N, max |f|, max ||M||))."""
+def _steps(group, dt):
     n_steps = int(round(group.t_final / dt))
     if abs(n_steps * dt - group.t_final) > 1e-9 * max(1.0, group.t_final):
         raise ValueError(f"t_final = {group.t_final} is not a whole number of steps dt = {dt}")
+    return n_steps
+
+
+def _step_loss(dt, weights: Weights, integrator):
+    """One step of one instance: ``(s, acc, accx, fmax, Mmax, n, theta, man, p) -> new carry``
+    (the closed-loop step of ``gq.make_step`` and the loss integrand accumulated)."""
+
+    def one(s, acc, accx, fmax, Mmax, n, theta, man, p):
+        dtype = theta.dtype
+        k = jax.tree_util.tree_map(lambda a: a.astype(dtype), theta_to_gains(theta))
+        step = gq.make_step(man, dt, integrator)
+        mg = p.m * p.g
+        s2, out, _, _ = step(s, n, p, k)
+        ex2 = jnp.sum(out.ex**2)
+        val = (weights.x * ex2 + weights.psi * out.Psi + weights.omega * jnp.sum(out.eOmega**2)
+               + weights.effort * ((out.f - mg) ** 2 + jnp.sum(out.M**2)))
+        val = jnp.where(jnp.isfinite(val), jnp.minimum(val, _CAP), _CAP)
+        ex2 = jnp.where(jnp.isfinite(ex2), jnp.minimum(ex2, _CAP), _CAP)
+        fmax = jnp.maximum(fmax, jax.lax.stop_gradient(jnp.abs(out.f)))
+        Mmax = jnp.maximum(Mmax, jax.lax.stop_gradient(jnp.sqrt(jnp.sum(out.M**2))))
+        return s2, acc + val, accx + ex2, fmax, Mmax
+
+    return one
+
+
+def _scan_loss(one, n_steps, remat, theta, man, s0, p, z):
+    def body(carry, n):
+        return one(*carry, n, theta, man, p), None
+
+    if remat:
+        body = jax.checkpoint(body)
+    (_, acc, accx, fmax, Mmax), _ = jax.lax.scan(body, (s0, z, z, z, z), jnp.arange(n_steps, dtype=jnp.int32))
+    return acc / n_steps, (accx / n_steps, fmax, Mmax)
+
+
+def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
+    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, (sum ||e_x||^2 / N, max |f|, max ||M||))."""
+    n_steps = _steps(group, dt)
+    one = _step_loss(dt, weights, integrator)
 
     def loss(theta, man, s0, p):
         dtype = theta.dtype
-        k = theta_to_gains(theta)
-        k = jax.tree_util.tree_map(lambda a: a.astype(dtype), k)
-        s0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), s0)
-        p = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), p)
-        step = gq.make_step(man, dt, integrator)
-        mg = p.m * p.g
-
-        def body(carry, n):
-            s, acc, accx, fmax, Mmax = carry
-            s2, out, _, _ = step(s, n, p, k)
-            ex2 = jnp.sum(out.ex**2)
-            val = (weights.x * ex2 + weights.psi * out.Psi + weights.omega * jnp.sum(out.eOmega**2)
-                   + weights.effort * ((out.f - mg) ** 2 + jnp.sum(out.M**2)))
-            ok = jnp.isfinite(val)
-            val = jnp.where(ok, jnp.minimum(val, _CAP), _CAP)
-            ex2 = jnp.where(jnp.isfinite(ex2), jnp.minimum(ex2, _CAP), _CAP)
-            fmax = jnp.maximum(fmax, jax.lax.stop_gradient(jnp.abs(out.f)))
-            Mmax = jnp.maximum(Mmax, jax.lax.stop_gradient(jnp.sqrt(jnp.sum(out.M**2))))
-            return (s2, acc + val, accx + ex2, fmax, Mmax), None
-
-        if remat:
-            body = jax.checkpoint(body)
-        z = jnp.zeros((), dtype)
-        (_, acc, accx, fmax, Mmax), _ = jax.lax.scan(body, (s0, z, z, z, z), jnp.arange(n_steps, dtype=jnp.int32))
-        return acc / n_steps, (accx / n_steps, fmax, Mmax)
+        cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+        return _scan_loss(one, n_steps, remat, theta, man, cast(s0), cast(p), jnp.zeros((), dtype))
 
     return loss
 
 
-def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4"):
+def _batched_rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
+    """The group's losses at once, ``loss(theta, man, s0, p)`` with the instances on the
+    LEADING axis (as :func:`task_data` gives them) -> per-instance ``(loss, (ex2, fmax,
+    Mmax))``: the same single-instance step batched struct-of-arrays
+    (``geoquad_jax._batch.soa_batch``, the transformation behind ``simulate_batch``)."""
+    from geoquad_jax._batch import soa_batch
+
+    n_steps = _steps(group, dt)
+    vone = soa_batch(_step_loss(dt, weights, integrator), (True,) * 5 + (False, False, True, True))
+
+    def loss(theta, man, s0, p):
+        dtype = theta.dtype
+        last = lambda t: jax.tree_util.tree_map(lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1), t)  # noqa: E731
+        cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+        man, s0, p = last(man), cast(last(s0)), cast(last(p))
+        B = s0.x.shape[-1]
+        return _scan_loss(vone, n_steps, remat, theta, man, s0, p, jnp.zeros((B,), dtype))
+
+    return loss
+
+
+LAYOUTS = ("soa", "vmap")
+
+
+def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4", layout="soa"):
     """``f(theta, data) -> (loss, aux)`` over a task; ``data`` = the groups' batched pytrees
     (from :func:`task_data`), aux = {group name: per-instance mean ||e_x||^2,
-    group name + "/fmax": per-instance max |f| [N], group name + "/Mmax": max ||M|| [N m]}."""
-    fns = [_rollout_loss(g, dt, weights, remat, integrator) for g in groups]
+    group name + "/fmax": per-instance max |f| [N], group name + "/Mmax": max ||M|| [N m]}.
+
+    ``layout="soa"`` (default) batches each group's instances struct-of-arrays (11x faster
+    than ``"vmap"`` at 256 instances x 1000 steps on a CPU, value and gradients alike; equal
+    to it to rounding, tests/test_tuning.py).  Jit ``f`` (or its gradient) with
+    ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` for that speed on a CPU."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "soa":
+        fns = [_batched_rollout_loss(g, dt, weights, remat, integrator) for g in groups]
+    else:
+        fns = [jax.vmap(_rollout_loss(g, dt, weights, remat, integrator), in_axes=(None, 0, 0, 0)) for g in groups]
     ws = [float(g.weight) for g in groups]
     names = [g.name for g in groups]
     wsum = sum(ws)
@@ -120,7 +169,7 @@ def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False,
         total = 0.0
         aux = {}
         for fn, w, name, (man, s0, p) in zip(fns, ws, names, data):
-            l, (ex2, fmax, Mmax) = jax.vmap(fn, in_axes=(None, 0, 0, 0))(theta, man, s0, p)
+            l, (ex2, fmax, Mmax) = fn(theta, man, s0, p)
             total = total + w * jnp.mean(l)
             aux[name] = ex2
             aux[name + "/fmax"] = fmax

@@ -31,6 +31,8 @@ import optax
 import geoquad_jax as gq
 from geoquad_jax import certificates as cert
 
+from geoquad_jax._batch import COMPILER_OPTIONS
+
 from .loss import Weights, make_task_loss, make_value_and_grad, task_data, theta_to_gains
 from .scenarios import task_B
 
@@ -43,7 +45,7 @@ class TuneConfig:
     lr: float = 0.05
     warmup: int = 5
     clip: float = 1.0
-    grad_mode: str = "forward"
+    grad_mode: str = "auto"  # "auto" | "forward" | "reverse"; see resolve_grad_mode
     dt: float = 2.5e-3
     integrator: str = "rk4"
     eval_every: int = 5
@@ -96,7 +98,7 @@ def evaluate(theta, groups, dt=2.5e-3, weights=Weights(), integrator="rk4"):
     if key not in _EVAL_CACHE:
         f = make_task_loss(groups, dt, weights, integrator=integrator)
         data = task_data(groups, theta.dtype)
-        _EVAL_CACHE[key] = (jax.jit(lambda th: f(th, data)), groups)  # keep groups alive: ids stay unique
+        _EVAL_CACHE[key] = (jax.jit(lambda th: f(th, data), compiler_options=COMPILER_OPTIONS), groups)  # keep groups alive: ids stay unique
     val, aux = _EVAL_CACHE[key][0](theta)
     return float(val), {k: (np.asarray(v) if "/" in k else np.sqrt(np.asarray(v))).tolist() for k, v in aux.items()}
 
@@ -108,18 +110,34 @@ def _optimizer(cfg: TuneConfig):
     return optax.chain(optax.clip_by_global_norm(cfg.clip), base)
 
 
+#: "auto" picks reverse mode from this many parameters and rollouts on (measured crossover,
+#: tuning.bench_grad_modes, struct-of-arrays loss, float32, 2-core CPU: 4 gains x 256 rollouts
+#: forward 0.82 s vs reverse 1.13 s; 12 gains x 256: 1.61 vs 0.83 s; 12 gains x 3: 1.09 vs 1.41 s)
+AUTO_REVERSE_MIN_PARAMS = 12
+AUTO_REVERSE_MIN_ROLLOUTS = 64
+
+
+def resolve_grad_mode(mode: str, n_params: int, n_rollouts: int) -> str:
+    """``"auto"`` -> the faster mode measured for this size (see the constants above)."""
+    if mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"grad_mode must be 'auto', 'forward' or 'reverse', got {mode!r}")
+    if mode != "auto":
+        return mode
+    big = n_params >= AUTO_REVERSE_MIN_PARAMS and n_rollouts >= AUTO_REVERSE_MIN_ROLLOUTS
+    return "reverse" if big else "forward"
+
+
 def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), weights: Weights = Weights()):
     """Tune log-gains ``theta0`` ((4,) or (12,)) on ``train_groups``; see the module docstring."""
     theta0 = jnp.asarray(theta0)
     if theta0.shape not in ((4,), (12,)):
         raise ValueError(f"theta0 must have shape (4,) or (12,), got {theta0.shape}")
-    if cfg.grad_mode not in ("forward", "reverse"):
-        raise ValueError(f"grad_mode must be 'forward' or 'reverse', got {cfg.grad_mode!r}")
+    grad_mode = resolve_grad_mode(cfg.grad_mode, theta0.shape[0], sum(g.size for g in train_groups))
     dtype = theta0.dtype
     t_start = time.time()
-    f = make_task_loss(train_groups, cfg.dt, weights, remat=cfg.grad_mode == "reverse", integrator=cfg.integrator)
+    f = make_task_loss(train_groups, cfg.dt, weights, remat=grad_mode == "reverse", integrator=cfg.integrator)
     data = task_data(train_groups, dtype)
-    vg = jax.jit(make_value_and_grad(f, cfg.grad_mode))
+    vg = jax.jit(make_value_and_grad(f, grad_mode), compiler_options=COMPILER_OPTIONS)
     val_groups = val_groups or []
     if val_groups:
         val_fn = lambda th: evaluate(th, val_groups, cfg.dt, weights, cfg.integrator)[0]  # noqa: E731
@@ -219,7 +237,7 @@ def tune(theta0, train_groups, val_groups=None, cfg: TuneConfig = TuneConfig(), 
     vl = evaluate(theta_best, val_groups, cfg.dt, weights, cfg.integrator)[0] if val_groups else float("nan")
     mb = float(mfun(jnp.asarray(theta_best))[0])
     cfgd = dict(cfg.__dict__)
-    cfgd.update({"B": B, "ev0": ev0, "start_scale": start_scale, "start_scaling": start_scaling,
+    cfgd.update({"grad_mode_used": grad_mode, "B": B, "ev0": ev0, "start_scale": start_scale, "start_scaling": start_scaling,
                  "weights": weights.__dict__})
     return TuneResult(theta=theta_best, gains=gains_dict(theta_best), train_loss=tl, val_loss=vl, margin=mb,
                       history=hist, wall_s=time.time() - t_start, config=cfgd)
@@ -237,7 +255,7 @@ def es_search(theta0, train_groups, budget_rollouts, popsize=8, sigma0=0.3, dt=2
     theta0 = jnp.asarray(theta0)
     f = make_task_loss(train_groups, dt, weights, integrator=integrator)
     data = task_data(train_groups, theta0.dtype)
-    pop_f = jax.jit(jax.vmap(lambda th: f(th, data)[0]))
+    pop_f = jax.jit(jax.vmap(lambda th: f(th, data)[0]), compiler_options=COMPILER_OPTIONS)
     n_roll = sum(g.size for g in train_groups)
     rng = np.random.default_rng(seed)
     P = theta0.shape[0]
