@@ -61,14 +61,16 @@ def test_jacfwd_equals_jacrev(task):
 
 
 def test_struct_of_arrays_loss_equals_vmap(task):
-    """The tuner's default layout batches the single-instance step struct-of-arrays; in float64
-    its loss, per-instance aux and forward-mode gradient equal the plain vmap layout's."""
-    f_v = L.make_task_loss(task["groups"], DT, L.Weights(), integrator=INTEG, layout="vmap")
-    val, grad, aux = jax.jit(L.make_value_and_grad(f_v, "forward"))(task["theta"], task["data"])
-    np.testing.assert_allclose(task["val"], val, rtol=1e-10)
-    np.testing.assert_allclose(task["grad"], grad, rtol=1e-9, atol=1e-14)
+    """Large groups are batched struct-of-arrays (the single-instance step transformed); in
+    float64 its loss, per-instance aux and forward-mode gradient equal the plain vmap layout's
+    (the fixture's groups have one instance each, so "auto" ran them with vmap)."""
+    assert all(g.size * task["theta"].shape[0] < L.AUTO_SOA_MIN_WORK for g in task["groups"])
+    f_s = L.make_task_loss(task["groups"], DT, L.Weights(), integrator=INTEG, layout="soa")
+    val, grad, aux = jax.jit(L.make_value_and_grad(f_s, "forward"))(task["theta"], task["data"])
+    np.testing.assert_allclose(val, task["val"], rtol=1e-10)
+    np.testing.assert_allclose(grad, task["grad"], rtol=1e-9, atol=1e-14)
     for name in aux:
-        np.testing.assert_allclose(task["aux"][name], aux[name], rtol=1e-10, err_msg=name)
+        np.testing.assert_allclose(aux[name], task["aux"][name], rtol=1e-10, err_msg=name)
     with pytest.raises(ValueError, match="layout"):
         L.make_task_loss(task["groups"], DT, layout="aos")
 

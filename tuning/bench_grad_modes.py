@@ -71,7 +71,7 @@ def main(argv=None):
     ap.add_argument("--per-axis", action="store_true")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--integrator", default="rk4")
-    ap.add_argument("--layout", choices=("soa", "vmap"), default="soa")
+    ap.add_argument("--layout", choices=("auto", "soa", "vmap"), default="soa")
     ap.add_argument("--modes", nargs="+", default=["primal", "forward", "reverse"])
     ap.add_argument("--_one", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)

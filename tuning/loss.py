@@ -143,24 +143,40 @@ def _batched_rollout_loss(group, dt, weights: Weights, remat: bool, integrator="
     return loss
 
 
-LAYOUTS = ("soa", "vmap")
+LAYOUTS = ("auto", "soa", "vmap")
+
+#: ``layout="auto"`` batches a group struct-of-arrays when (instances x parameters) reaches
+#: this; below it, per-kernel overhead dominates (tuning.bench_grad_modes, float32, 2-core CPU,
+#: forward gradient: 1 rollout x 4000 steps, P = 4: soa 1.07 s, vmap 0.32 s; 3 x 4000, P = 12:
+#: soa 1.09 s, vmap 1.46 s; 256 x 1000, P = 4 or 12: soa ~10x faster)
+AUTO_SOA_MIN_WORK = 32
 
 
-def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4", layout="soa"):
+def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False, integrator="rk4", layout="auto"):
     """``f(theta, data) -> (loss, aux)`` over a task; ``data`` = the groups' batched pytrees
     (from :func:`task_data`), aux = {group name: per-instance mean ||e_x||^2,
     group name + "/fmax": per-instance max |f| [N], group name + "/Mmax": max ||M|| [N m]}.
 
-    ``layout="soa"`` (default) batches each group's instances struct-of-arrays (11x faster
-    than ``"vmap"`` at 256 instances x 1000 steps on a CPU, value and gradients alike; equal
-    to it to rounding, tests/test_tuning.py).  Jit ``f`` (or its gradient) with
-    ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` for that speed on a CPU."""
+    ``layout="soa"`` batches each group's instances struct-of-arrays (~10x faster than
+    ``"vmap"`` at 256 instances x 1000 steps on a CPU, value and gradients alike; equal to it to
+    rounding, tests/test_tuning.py); ``"auto"`` (default) uses it for a group whose instances
+    x parameters reach :data:`AUTO_SOA_MIN_WORK` and ``jax.vmap`` below that.  Jit ``f`` (or
+    its gradient) with ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` for that speed
+    on a CPU."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    if layout == "soa":
-        fns = [_batched_rollout_loss(g, dt, weights, remat, integrator) for g in groups]
-    else:
-        fns = [jax.vmap(_rollout_loss(g, dt, weights, remat, integrator), in_axes=(None, 0, 0, 0)) for g in groups]
+
+    def one_group(g):
+        soa = _batched_rollout_loss(g, dt, weights, remat, integrator)
+        vm = jax.vmap(_rollout_loss(g, dt, weights, remat, integrator), in_axes=(None, 0, 0, 0))
+
+        def fn(theta, man, s0, p):  # the choice is static: theta's shape is known at trace time
+            use_soa = layout == "soa" or (layout == "auto" and g.size * theta.shape[0] >= AUTO_SOA_MIN_WORK)
+            return (soa if use_soa else vm)(theta, man, s0, p)
+
+        return fn
+
+    fns = [one_group(g) for g in groups]
     ws = [float(g.weight) for g in groups]
     names = [g.name for g in groups]
     wsum = sum(ws)
