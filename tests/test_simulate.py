@@ -135,6 +135,21 @@ def test_simulate_inside_a_user_jit_matches_top_level():
     np.testing.assert_allclose(traced, top.state.x, rtol=0, atol=1e-12)
 
 
+def test_no_recompilation_when_states_gains_params_change():
+    import dataclasses
+
+    from geoquad_jax import _simulate as S
+
+    gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
+    n = S._simulate._cache_size()
+    s1 = S_TILT.replace(x=S_TILT.x + 1.0, omega=jnp.asarray([0.3, -0.2, 0.1]))
+    p1 = dataclasses.replace(P, m=5.0, J=P.J * 1.1)  # Python float: cast before the jit
+    k1 = dataclasses.replace(K, kR=9.5, kOmega=jnp.asarray(3.0))
+    tr = gq.simulate(s1, HOVER, p1, k1, dt=5e-3, t_final=1.0)
+    assert S._simulate._cache_size() == n
+    assert float(tr.state.x[0, 0]) == pytest.approx(1.0)
+
+
 def test_grad_wrt_state_and_params_finite_from_near_pi():
     s = S_TILT.replace(R=so3.exp(jnp.asarray([0.0, 0.0, np.pi - 1e-3])))
 
