@@ -50,7 +50,7 @@ from ._study import BasinConfig, classify
 __all__ = ["StudyResult", "run_study", "load_study", "compile_chunk", "sample_trajectories", "DEFAULT_CHUNK", "DEFAULT_MICRO"]
 
 DEFAULT_CHUNK = 4096
-DEFAULT_MICRO = 4096  # samples per time scan on one device (cache-sized on a CPU; benchmarks/NOTES.md)
+DEFAULT_MICRO = 4096  # samples per time scan on one device (larger blocks ran faster up to the share; benchmarks/NOTES.md 6c)
 MANIFEST_VERSION = 1
 
 # ------------------------------------------------------------------------------------------
