@@ -15,7 +15,7 @@ SUBCOMMANDS = [
     ("maneuver", "geoquad_jax._cli_maneuver"),
     ("basin", "geoquad_jax.basin._cli"),
     ("certify", "geoquad_jax._cli_certify"),
-    ("tune", "tuning.cli"),
+    ("tune", "geoquad_tuning.cli"),
 ]
 
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import geoquad_jax as gq
-from tuning import loss as L
-from tuning import optimize as O
-from tuning import scenarios as S
+from geoquad_tuning import loss as L
+from geoquad_tuning import optimize as O
+from geoquad_tuning import scenarios as S
 
 DT = 2.5e-3
 INTEG = "euler"

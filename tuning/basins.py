@@ -1,6 +1,6 @@
 """Empirical basins of tuned gain sets, with the basin study (``geoquad_jax.basin``).
 
-    PYTHONPATH=. python -m tuning.basins --runs runs/hover30_free runs/hover30_cert --n 1024 \
+    PYTHONPATH=. python -m geoquad_tuning.basins --runs runs/hover30_free runs/hover30_cert --n 1024 \
         --dt 5e-4 --t-final 4 --omega-max 5 --out runs/basins.json
 
 For each gain set (the paper's, and the tuned gains of each run folder's ``result.json``) a

@@ -1,6 +1,6 @@
 """Forward- vs reverse-mode gradient of the rollout loss: time and memory.
 
-    PYTHONPATH=. python -m tuning.bench_grad_modes --batch 256 --steps 1000 [--per-axis] [--x64] [--layout vmap]
+    PYTHONPATH=. python -m geoquad_tuning.bench_grad_modes --batch 256 --steps 1000 [--per-axis] [--x64] [--layout vmap]
 
 Each mode runs in its own subprocess (clean peak RSS).  The task is a batch of circles
 (radius 1 m, speeds spread over 0.5-3 m/s) from rest, RK4 at dt = 2.5e-3, the default loss
@@ -27,8 +27,8 @@ def one(mode, batch, steps, per_axis, x64, integrator, layout="soa"):
     import numpy as np
 
     import geoquad_jax as gq
-    from tuning import loss as L
-    from tuning import scenarios as S
+    from geoquad_tuning import loss as L
+    from geoquad_tuning import scenarios as S
 
     dt = 2.5e-3
     g = S.circle_group(tuple(np.linspace(0.5, 3.0, batch).tolist()), t_final=steps * dt)
@@ -79,7 +79,7 @@ def main(argv=None):
         return one(a._one, a.batch, a.steps, a.per_axis, a.x64, a.integrator, a.layout)
     rows = []
     for mode in a.modes:
-        cmd = [sys.executable, "-m", "tuning.bench_grad_modes", "--_one", mode, "--batch", str(a.batch), "--steps",
+        cmd = [sys.executable, "-m", "geoquad_tuning.bench_grad_modes", "--_one", mode, "--batch", str(a.batch), "--steps",
                str(a.steps), "--integrator", a.integrator, "--layout", a.layout] + (["--per-axis"] if a.per_axis else []) + (
                    ["--x64"] if a.x64 else [])
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]

@@ -146,7 +146,7 @@ def _batched_rollout_loss(group, dt, weights: Weights, remat: bool, integrator="
 LAYOUTS = ("auto", "soa", "vmap")
 
 #: ``layout="auto"`` batches a group struct-of-arrays when (instances x parameters) reaches
-#: this; below it, per-kernel overhead dominates (tuning.bench_grad_modes, float32, 2-core CPU,
+#: this; below it, per-kernel overhead dominates (geoquad_tuning.bench_grad_modes, float32, 2-core CPU,
 #: forward gradient: 1 rollout x 4000 steps, P = 4: soa 1.07 s, vmap 0.32 s; 3 x 4000, P = 12:
 #: soa 1.09 s, vmap 1.46 s; 256 x 1000, P = 4 or 12: soa ~10x faster)
 AUTO_SOA_MIN_WORK = 32

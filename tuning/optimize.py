@@ -1,7 +1,7 @@
 """The gain tuner: optax on log-gains through rollouts, a certified mode, and an ES baseline.
 
 ``tune`` runs Adam (default; with a warm-up/cosine schedule and global-norm clipping) on the
-task loss of :mod:`tuning.loss`, evaluates a held-out validation task every ``eval_every``
+task loss of :mod:`geoquad_tuning.loss`, evaluates a held-out validation task every ``eval_every``
 iterations, stops early after ``patience`` evaluations without improvement, and returns the
 best parameters by validation loss.
 
@@ -110,7 +110,7 @@ def _optimizer(cfg: TuneConfig):
 
 
 #: "auto" picks reverse mode from this many parameters and rollouts on (measured crossover,
-#: tuning.bench_grad_modes, struct-of-arrays loss, float32, 2-core CPU: 4 gains x 256 rollouts
+#: geoquad_tuning.bench_grad_modes, struct-of-arrays loss, float32, 2-core CPU: 4 gains x 256 rollouts
 #: forward 0.82 s vs reverse 1.13 s; 12 gains x 256: 1.61 vs 0.83 s; 12 gains x 3: 1.09 vs 1.41 s)
 AUTO_REVERSE_MIN_PARAMS = 12
 AUTO_REVERSE_MIN_ROLLOUTS = 64
