@@ -13,7 +13,6 @@ def run(cfg):
     import jax.numpy as jnp
 
     import geoquad_jax as gq
-    from geoquad_jax import _batch
     from geoquad_jax import _simulate as S
 
     from ._common import random_states
@@ -35,14 +34,14 @@ def run(cfg):
     if cfg.get("compile_batch", True):
         B = 256
         sb = random_states(B, dt_)
-        kw = dict(dt=1e-3, n_steps=n, integrator="rk4", save_every=1, motor_limit=None, outputs="final", layout="soa",
-                  pb=False, kb=False, chunk=B, devices=tuple(jax.local_devices()[:1]), min_fanout=2)
         t0 = time.perf_counter()
-        lo = _batch._simulate_batch.lower(sb, man, p, k, **kw)
+        jax.block_until_ready(gq.simulate_batch(sb, man, p, k, 1e-3, n * 1e-3, devices=1).state.x)
         t1 = time.perf_counter()
-        lo.compile()
+        jax.block_until_ready(gq.simulate_batch(sb, man, p, k, 1e-3, n * 1e-3, devices=1).state.x)
         t2 = time.perf_counter()
-        rows.append({"what": "simulate_batch (soa, final, batch 256)", "trace_s": t1 - t0, "compile_s": t2 - t1})
+        # first call = trace + compile + run; the second call is the run alone
+        rows.append({"what": "simulate_batch (soa, final, batch 256)", "trace_s": 0.0,
+                     "compile_s": (t1 - t0) - (t2 - t1)})
     return {"rows": rows}
 
 

@@ -24,7 +24,7 @@ def _setup(batch, steps, dtype="float32"):
     import jax.numpy as jnp
 
     import geoquad_jax as gq
-    from geoquad_jax import _batch
+    from geoquad_jax._rollout import Batch, final_summary, make_body
 
     from ._common import random_states
     from ._variants import maneuver
@@ -33,8 +33,8 @@ def _setup(batch, steps, dtype="float32"):
     p = gq.QuadParams.paper(dt_)
     s0 = random_states(batch, dt_, seed=0, spread=0.5)
     man = maneuver("position")
-    step = gq.make_step(man, 1e-3, "rk4")
-    one = _batch._batched(_batch._body(step), (True, True, False, False, False), "soa", batch, 2)
+    body = make_body(final_summary(), dt=1e-3, n_steps=steps, batch=Batch(layout="soa"))[0]
+    one = lambda s, fl, n, p, k: body(s, fl, (), n, man, p, k)  # noqa: E731  (one step of the rollout)
     T = steps * 1e-3
     xdT = jnp.stack([jnp.cos(T), jnp.sin(T), -1.0]).astype(dt_)[:, None]
     vdT = jnp.stack([-jnp.sin(T), jnp.cos(T), 0.0]).astype(dt_)[:, None]
@@ -45,7 +45,7 @@ def _setup(batch, steps, dtype="float32"):
 
         def body(carry, n):
             s, fl = carry
-            s, fl, _, _, _ = one(s, fl, n, p, k)
+            s, fl, _, _ = one(s, fl, n, p, k)
             return (s, fl), None
 
         if ckpt:
@@ -60,7 +60,7 @@ def _setup(batch, steps, dtype="float32"):
 def measure(mode, batch=256, steps=1000, repeats=3):
     import jax
 
-    from geoquad_jax._batch import COMPILER_OPTIONS
+    from geoquad_jax._parallel import COMPILER_OPTIONS
 
     rollout, theta = _setup(batch, steps)
     if mode == "forward":

@@ -60,7 +60,8 @@ def step_cost(batch=4096, dtype="float32", layout="soa", min_fanout=2, integrato
     import jax.numpy as jnp
 
     import geoquad_jax as gq
-    from geoquad_jax import _batch
+    from geoquad_jax._parallel import COMPILER_OPTIONS
+    from geoquad_jax._rollout import Batch, final_summary, make_body
 
     from ._common import random_states
     from ._variants import maneuver
@@ -69,10 +70,12 @@ def step_cost(batch=4096, dtype="float32", layout="soa", min_fanout=2, integrato
     p = gq.QuadParams.paper(dt_)
     k = gq.Gains.paper(p, dtype=dt_)
     s0 = random_states(batch, dt_, seed=0)
-    step = gq.make_step(maneuver("position"), 1e-3, integrator)
-    f = _batch._batched(_batch._body(step), (True, True, False, False, False), layout, batch, min_fanout)
+    man = maneuver("position")
+    body = make_body(final_summary(), dt=1e-3, n_steps=1, integrator=integrator,
+                     batch=Batch(layout=layout, min_fanout=min_fanout))[0]
+    f = lambda s, fl, n, p, k: body(s, fl, (), n, man, p, k)  # noqa: E731  (one step of the rollout)
     fl0 = jnp.zeros((batch,), jnp.int32)
-    g = jax.jit(lambda s, fl, n: f(s, fl, n, p, k)[:2], compiler_options=_batch.COMPILER_OPTIONS)
+    g = jax.jit(lambda s, fl, n: f(s, fl, n, p, k)[:2], compiler_options=COMPILER_OPTIONS)
     comp = g.lower(s0, fl0, jnp.int32(3)).compile()
     ca = comp.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca

@@ -4,10 +4,12 @@ from . import _so3 as so3
 from . import basin, certificates, maneuvers
 from ._batch import BatchFinal, simulate_batch
 from ._commands import MODE_NAMES, AttitudeCommand, Constant, PositionCommand, VelocityCommand, taylor
+from ._rollout import Batch, SoAFallbackWarning, StepInfo, Summary, rollout
 from ._dynamics import StateDot, dynamics, mixer_matrix, saturate_wrench, thrusts_from_wrench, wrench_from_thrusts
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, Segment
-from ._simulate import Trajectory, closed_loop, make_step, simulate
+from ._simulate import Trajectory, simulate
+from ._step import closed_loop, make_step
 from ._types import (
     FLAG_ATTITUDE_THRUST_GUARD,
     FLAG_BAD_INITIAL_R,
@@ -26,7 +28,16 @@ from ._types import (
     VelocityRef,
     describe_flags,
 )
-from .controllers import AttitudeThrust, attitude_control, computed_attitude, position_control, velocity_control
+from .controllers import (
+    AttitudeControl,
+    AttitudeThrust,
+    PositionControl,
+    VelocityControl,
+    attitude_control,
+    computed_attitude,
+    position_control,
+    velocity_control,
+)
 
 __version__ = "0.1.0"
 
@@ -56,6 +67,11 @@ __all__ = [
     "simulate",
     "simulate_batch",
     "BatchFinal",
+    "rollout",
+    "Summary",
+    "StepInfo",
+    "Batch",
+    "SoAFallbackWarning",
     "FLAG_ATTITUDE_THRUST_GUARD",
     "FLAG_BAD_INITIAL_R",
     "FLAG_BAD_PARAMS",
@@ -73,6 +89,9 @@ __all__ = [
     "VelocityRef",
     "describe_flags",
     "AttitudeThrust",
+    "AttitudeControl",
+    "PositionControl",
+    "VelocityControl",
     "attitude_control",
     "computed_attitude",
     "position_control",

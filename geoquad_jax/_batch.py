@@ -1,490 +1,26 @@
-"""Struct-of-arrays batching: a jaxpr transformation of the single-vehicle code.
+"""``simulate_batch``: many vehicles at once, the batch as the LAST axis of every leaf.
 
-``soa_vmap(fun)`` batches a single-vehicle function the way ``jax.vmap`` does, with the
-batch as the LAST axis of every batched input and output, but it also guarantees the
-struct-of-arrays layout inside: the function is traced once for one vehicle, and every
-equation whose inputs depend on the batch is rewritten component by component, so a
-``(3, 3)`` matrix becomes nine flat ``(B,)`` arrays and ``A @ x`` becomes nine multiplies
-and six adds on them.  Equations that do not depend on the batch (the reference sample of
-the command, the segment switch, constants) are bound unchanged, once for the batch.
-
-Why not ``jax.vmap``: its batching rules move the batch axis to the front of ``stack``,
-``concatenate`` and ``reduce`` results, so XLA:CPU sees ``f32[B, 3]`` arrays with the
-batch as the MAJOR dimension, reductions over a minor axis of length 3 and hundreds of
-transposes (benchmarks/NOTES.md).  The equations are still the readable single-vehicle
-code of ``controllers/``, ``_dynamics.py`` and ``_integrators.py``: nothing here knows
-about quadrotors.
-
-Supported: element-wise ``lax`` primitives, the structural ones (broadcast, reshape,
-squeeze, slice, concatenate, stack, transpose, rev), reductions, ``dot_general``, nested
-``jit`` / custom-derivative calls (inlined: differentiating the result differentiates
-the primal code) and ``cond`` / ``switch`` with an index that does not depend on the
-batch.  Anything else raises :class:`Unsupported` (a ``NotImplementedError``);
-``simulate_batch`` then falls back to ``jax.vmap`` with a warning.
-
-``simulate_batch`` (below) is the public batched entry point built on it: chunks of the
-batch scanned over time one after the other, sharded over local devices.
+The same rollout as :func:`~geoquad_jax.simulate` (``_rollout.py``, the one time loop), with
+the single-vehicle step batched from outside (struct-of-arrays by default, ``_soa.py``) and
+the batch cut into chunks and spread over local devices (``_parallel.py``).
 """
 
 from __future__ import annotations
 
-import functools
-import math
-
 import jax
-import jax.extend as jex
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
-from ._integrators import INTEGRATORS
+from ._commands import cast_tree
 from ._maneuver import as_maneuver
-from ._simulate import Trajectory, _finite_state, make_step, top_level_jit
-from ._types import FLAG_NONFINITE, ControlOutput, Gains, QuadParams, State
+from ._parallel import DEFAULT_CHUNK, run_batched
+from ._rollout import LAYOUTS, Batch, final_summary, rollout, trajectory_summary
+from ._simulate import check_commands, trajectory_from
+from ._types import ControlOutput, Gains, QuadParams, State
 from ._types import _pytree as _pytree_dc
-from ._validate import input_flags, validate_gains, validate_params, validate_time
+from ._validate import validate_gains, validate_options, validate_params, validate_time
 
-__all__ = ["simulate_batch", "BatchFinal", "soa_vmap", "soa_batch", "Unsupported", "COMPILER_OPTIONS"]
-
-
-class Unsupported(NotImplementedError):
-    """A primitive the component-wise transformation does not handle."""
-
-
-_ELEMENTWISE = {
-    "add", "sub", "mul", "div", "neg", "max", "min", "abs", "sign", "sqrt", "rsqrt", "cbrt",
-    "exp", "exp2", "log", "log1p", "expm1", "sin", "cos", "tan", "asin", "acos", "atan",
-    "atan2", "sinh", "cosh", "tanh", "asinh", "acosh", "atanh", "logistic", "pow",
-    "integer_pow", "square", "select_n", "eq", "ne", "lt", "le", "gt", "ge", "and", "or",
-    "not", "xor", "convert_element_type", "floor", "ceil", "round", "is_finite", "rem",
-    "clamp", "copy", "copy_p", "reduce_precision", "erf", "erfc", "erf_inv", "lgamma",
-    "digamma", "nextafter", "imag", "real", "conj", "stop_gradient", "optimization_barrier",
-}
-
-
-class _Ctx:
-    def __init__(self, batch: int):
-        self.B = batch
-
-    def full(self, e):
-        """An element as a ``(B,)`` array."""
-        if jnp.ndim(e) == 1:
-            return e
-        return jnp.broadcast_to(e, (self.B,))
-
-
-def _is_b(v) -> bool:
-    return isinstance(v, np.ndarray) and v.dtype == object
-
-
-def _to_obj(x) -> np.ndarray:
-    """An unbatched array as an object array of its scalar elements."""
-    x = jnp.asarray(x)
-    out = np.empty(x.shape, dtype=object)
-    if x.ndim == 0:
-        out[()] = x
-        return out
-    flat = jnp.reshape(x, (-1,))
-    for i, idx in enumerate(np.ndindex(x.shape)):
-        out[idx] = flat[i]
-    return out
-
-
-def _wrap0(e) -> np.ndarray:
-    out = np.empty((), dtype=object)
-    out[()] = e
-    return out
-
-
-def _ew(ctx, prim, params, args):
-    objs = [a if _is_b(a) else _to_obj(a) for a in args]
-    shape = np.broadcast_shapes(*[o.shape for o in objs])
-    objs = [np.broadcast_to(o, shape) for o in objs]
-    out = np.empty(shape, dtype=object)
-    for idx in np.ndindex(shape):
-        es = [o[idx] for o in objs]
-        if any(jnp.ndim(e) == 1 for e in es):
-            es = [ctx.full(e) for e in es]
-        r = prim.bind(*es, **params)
-        out[idx] = r[0] if prim.multiple_results else r
-    return out
-
-
-def _reduce(a, axes, fn):
-    axes = tuple(sorted(axes))
-    keep = [d for d in range(a.ndim) if d not in axes]
-    t = a.transpose(keep + list(axes))
-    kshape = tuple(a.shape[d] for d in keep)
-    t = t.reshape(kshape + (-1,))
-    out = np.empty(kshape, dtype=object)
-    for idx in np.ndindex(kshape):
-        out[idx] = functools.reduce(fn, list(t[idx]))
-    return out
-
-
-def _bcast_in_dim(a, shape, bdims):
-    inter = [1] * len(shape)
-    for i, d in enumerate(bdims):
-        inter[d] = a.shape[i]
-    return np.broadcast_to(a.reshape(inter), tuple(shape))
-
-
-def _dot_general(ctx, a, b, params):
-    (ca, cb), (ba, bb) = params["dimension_numbers"]
-    a = a if _is_b(a) else _to_obj(a)
-    b = b if _is_b(b) else _to_obj(b)
-    fa = [d for d in range(a.ndim) if d not in ca and d not in ba]
-    fb = [d for d in range(b.ndim) if d not in cb and d not in bb]
-    at = a.transpose(list(ba) + fa + list(ca))
-    bt = b.transpose(list(bb) + fb + list(cb))
-    bshape = tuple(a.shape[d] for d in ba)
-    fas = tuple(a.shape[d] for d in fa)
-    fbs = tuple(b.shape[d] for d in fb)
-    nc = int(np.prod([a.shape[d] for d in ca], dtype=int))
-    at = at.reshape(bshape + fas + (nc,))
-    bt = bt.reshape(bshape + fbs + (nc,))
-    out = np.empty(bshape + fas + fbs, dtype=object)
-    for bi in np.ndindex(bshape):
-        for i in np.ndindex(fas):
-            for j in np.ndindex(fbs):
-                terms = [at[bi + i + (c,)] * bt[bi + j + (c,)] for c in range(nc)]
-                out[bi + i + j] = functools.reduce(lambda x, y: x + y, terms) if terms else 0.0
-    return out
-
-
-def _eval(ctx, jaxpr, consts, args):
-    env = {}
-
-    def read(v):
-        if isinstance(v, jex.core.Literal):
-            return v.val
-        return env[v]
-
-    def write(v, val):
-        if not isinstance(v, jex.core.DropVar):
-            env[v] = val
-
-    for v, c in zip(jaxpr.constvars, consts):
-        write(v, c)
-    for v, a in zip(jaxpr.invars, args):
-        write(v, a)
-    for eqn in jaxpr.eqns:
-        ins = [read(v) for v in eqn.invars]
-        outs = _eval_eqn(ctx, eqn, ins)
-        if not eqn.primitive.multiple_results:
-            outs = [outs]
-        for v, o in zip(eqn.outvars, outs):
-            write(v, o)
-    return [read(v) for v in jaxpr.outvars]
-
-
-def _eval_eqn(ctx, eqn, ins):
-    prim = eqn.primitive
-    name = prim.name
-    params = eqn.params
-    if not any(_is_b(a) for a in ins):
-        return prim.bind(*ins, **params)
-    if name in ("jit", "pjit", "closed_call", "core_call", "remat", "checkpoint"):
-        j = params.get("jaxpr", params.get("call_jaxpr"))
-        if isinstance(j, jex.core.ClosedJaxpr):
-            return _eval(ctx, j.jaxpr, j.consts, ins)
-        return _eval(ctx, j, (), ins)
-    if name in ("custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr"):
-        j = params.get("call_jaxpr", params.get("fun_jaxpr"))
-        return _eval(ctx, j.jaxpr, j.consts, ins)
-    if name in _ELEMENTWISE:
-        if name == "optimization_barrier":
-            flat, tree = _flatten_vals(ctx, ins)
-            flat = list(lax.optimization_barrier(tuple(flat)))
-            return _unflatten_vals(tree, flat)
-        return _ew(ctx, prim, params, ins)
-    a = ins[0]
-    if not _is_b(a) and name not in ("concatenate", "stack", "dot_general", "cond", "select_n"):
-        a = _to_obj(a)
-    if name == "broadcast_in_dim":
-        return _bcast_in_dim(a, params["shape"], params["broadcast_dimensions"])
-    if name == "reshape":
-        if params.get("dimensions") not in (None, ()):
-            raise Unsupported("reshape with dimensions")
-        return a.reshape(params["new_sizes"])
-    if name == "squeeze":
-        return np.squeeze(a, axis=tuple(params["dimensions"])) if params["dimensions"] else a
-    if name == "expand_dims":
-        return np.expand_dims(a, tuple(params["dimensions"]))
-    if name == "transpose":
-        return a.transpose(params["permutation"])
-    if name == "rev":
-        return np.flip(a, axis=tuple(params["dimensions"]))
-    if name == "slice":
-        st = params["strides"] or (1,) * a.ndim
-        sl = tuple(slice(s, e, k) for s, e, k in zip(params["start_indices"], params["limit_indices"], st))
-        return a[sl].copy()
-    if name == "concatenate":
-        objs = [x if _is_b(x) else _to_obj(x) for x in ins]
-        return np.concatenate(objs, axis=params["dimension"])
-    if name == "stack":
-        objs = [x if _is_b(x) else _to_obj(x) for x in ins]
-        return np.stack(objs, axis=params.get("axis", params.get("dimension", 0)))
-    if name in ("reduce_sum", "reduce_max", "reduce_min", "reduce_and", "reduce_or", "reduce_prod"):
-        fn = {
-            "reduce_sum": lambda x, y: x + y,
-            "reduce_prod": lambda x, y: x * y,
-            "reduce_max": jnp.maximum,
-            "reduce_min": jnp.minimum,
-            "reduce_and": jnp.logical_and,
-            "reduce_or": jnp.logical_or,
-        }[name]
-        return _reduce(a, params["axes"], fn)
-    if name == "dot_general":
-        return _dot_general(ctx, ins[0], ins[1], params)
-    if name == "cond":
-        return _cond(ctx, ins, params)
-    raise Unsupported(f"soa_vmap: primitive {name!r} on batched operands")
-
-
-def _flatten_vals(ctx, vals):
-    """Object arrays -> flat list of (B,) arrays, with a structure to rebuild them."""
-    flat, tree = [], []
-    for v in vals:
-        if _is_b(v):
-            tree.append(("b", v.shape, len(flat)))
-            flat.extend(ctx.full(e) for e in v.reshape(-1))
-        else:
-            tree.append(("u", None, len(flat)))
-            flat.append(v)
-    return flat, tree
-
-
-def _unflatten_vals(tree, flat):
-    out = []
-    for kind, shape, i in tree:
-        if kind == "u":
-            out.append(flat[i])
-        else:
-            n = math.prod(shape)
-            o = np.empty((n,), dtype=object)
-            for j in range(n):
-                o[j] = flat[i + j]
-            out.append(o.reshape(shape))
-    return out
-
-
-def _cond(ctx, ins, params):
-    index, ops = ins[0], ins[1:]
-    if _is_b(index):
-        raise Unsupported("cond/switch with a batched index")
-    flat, tree = _flatten_vals(ctx, ops)
-    branches = params["branches"]
-    out_avals = branches[0].out_avals
-
-    def make(br):
-        def f(*fl):
-            vals = _unflatten_vals(tree, list(fl))
-            outs = _eval(ctx, br.jaxpr, br.consts, vals)
-            res = []
-            for o, av in zip(outs, out_avals):
-                o = o if _is_b(o) else _to_obj(jnp.broadcast_to(jnp.asarray(o, av.dtype), av.shape))
-                res.extend(ctx.full(jnp.asarray(e, av.dtype)) for e in o.reshape(-1))
-            return tuple(res)
-
-        return f
-
-    res = lax.switch(index, [make(b) for b in branches], *flat)
-    outs, i = [], 0
-    for av in out_avals:
-        n = math.prod(av.shape)
-        o = np.empty((n,), dtype=object)
-        for j in range(n):
-            o[j] = res[i + j]
-        i += n
-        outs.append(o.reshape(av.shape))
-    return outs
-
-
-def _split_in(ctx, x):
-    """A batched input (batch last) -> object array of (B,) slices."""
-    x = jnp.asarray(x)
-    shape = x.shape[:-1]
-    out = np.empty(shape, dtype=object)
-    flat = jnp.reshape(x, (-1, x.shape[-1]))
-    for i, idx in enumerate(np.ndindex(shape)):
-        out[idx] = flat[i]
-    return out
-
-
-def _join_out(ctx, o, aval):
-    if not _is_b(o):
-        o = jnp.asarray(o, aval.dtype)
-        return jnp.broadcast_to(o[..., None], aval.shape + (ctx.B,))
-    elems = [ctx.full(jnp.asarray(e, aval.dtype)) for e in o.reshape(-1)]
-    if not elems:
-        return jnp.zeros(aval.shape + (ctx.B,), aval.dtype)
-    return jnp.reshape(jnp.stack(elems), aval.shape + (ctx.B,))
-
-
-def soa_vmap(fun, in_batched):
-    """``jax.vmap(fun, in_axes=-1, out_axes=-1)`` in struct-of-arrays form.
-
-    ``in_batched``: a tuple of bools, one per positional argument (each a pytree): True
-    where that argument carries the batch as the last axis of every leaf, False where
-    it is shared by the batch.  Every output leaf gets the batch as its last axis.
-    Raises :class:`Unsupported` for primitives outside the supported set.
-    """
-
-    def wrapped(*args):
-        if len(args) != len(in_batched):
-            raise TypeError(f"expected {len(in_batched)} arguments, got {len(args)}")
-        sizes = set()
-        singles = []
-        for a, b in zip(args, in_batched):
-            if b:
-                leaves = jax.tree_util.tree_leaves(a)
-                for leaf in leaves:
-                    if jnp.ndim(leaf) < 1:
-                        raise ValueError("a batched argument's leaves need the batch as their last axis")
-                    sizes.add(jnp.shape(leaf)[-1])
-                singles.append(
-                    jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x)[:-1], jnp.result_type(x)), a)
-                )
-            else:
-                singles.append(jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), a))
-        if len(sizes) != 1:
-            raise ValueError(f"batched arguments must share one batch size (last axis), got {sorted(sizes)}")
-        ctx = _Ctx(sizes.pop())
-        closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*singles)
-        flat_in = []
-        for a, b in zip(args, in_batched):
-            for leaf in jax.tree_util.tree_leaves(a):
-                flat_in.append(_split_in(ctx, leaf) if b else jnp.asarray(leaf))
-        outs = _eval(ctx, closed.jaxpr, closed.consts, flat_in)
-        out_avals = closed.out_avals
-        joined = [_join_out(ctx, o, av) for o, av in zip(outs, out_avals)]
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), joined)
-
-    return wrapped
-
-
-def _live_eqns(jaxpr):
-    """Indices of the equations that an output depends on (dead-code elimination)."""
-    live = {v for v in jaxpr.outvars if not isinstance(v, jex.core.Literal)}
-    keep = []
-    for i in range(len(jaxpr.eqns) - 1, -1, -1):
-        eqn = jaxpr.eqns[i]
-        if eqn.effects or any((not isinstance(v, jex.core.DropVar)) and v in live for v in eqn.outvars):
-            keep.append(i)
-            live.update(v for v in eqn.invars if not isinstance(v, jex.core.Literal))
-    return keep[::-1]
-
-
-def _eval_barriered(jaxpr, consts, args, min_fanout, batch):
-    """Evaluate a flat jaxpr (ops on ``(B,)`` arrays), wrapping every floating ``(B,)``
-    value that at least ``min_fanout`` equations use in ``lax.optimization_barrier``.
-
-    XLA:CPU otherwise duplicates cheap shared producers into each consumer fusion (the
-    compiled step did ~10x the written FLOPs); a barrier makes the value a fusion output,
-    computed once.  It only acts if XLA's ``cse_barrier_expander`` pass is disabled (see
-    :data:`COMPILER_OPTIONS`): by default XLA:CPU deletes barriers before fusion.
-    """
-    keep = _live_eqns(jaxpr)
-    eqns = [jaxpr.eqns[i] for i in keep]
-    uses = {}
-    for eqn in eqns:
-        for v in eqn.invars:
-            if not isinstance(v, jex.core.Literal):
-                uses[v] = uses.get(v, 0) + 1
-    env = {}
-
-    def read(v):
-        return v.val if isinstance(v, jex.core.Literal) else env[v]
-
-    for v, c in zip(jaxpr.constvars, consts):
-        env[v] = c
-    for v, a in zip(jaxpr.invars, args):
-        env[v] = a
-    for eqn in eqns:
-        ins = [read(v) for v in eqn.invars]
-        name = eqn.primitive.name
-        if name == "cond":
-            params = dict(eqn.params)
-            params["branches"] = tuple(
-                jax.make_jaxpr(functools.partial(_closed_barriered, br, min_fanout, batch))(*ins[1:])
-                for br in eqn.params["branches"]
-            )
-            outs = eqn.primitive.bind(*ins, **params)
-        else:
-            outs = eqn.primitive.bind(*ins, **eqn.params)
-        if not eqn.primitive.multiple_results:
-            outs = [outs]
-        for v, o in zip(eqn.outvars, outs):
-            if isinstance(v, jex.core.DropVar):
-                continue
-            av = v.aval
-            if (
-                min_fanout
-                and uses.get(v, 0) >= min_fanout
-                and getattr(av, "shape", None) == (batch,)
-                and jnp.issubdtype(av.dtype, jnp.floating)
-                and name not in ("slice", "squeeze", "reshape", "optimization_barrier", "broadcast_in_dim")
-            ):
-                o = lax.optimization_barrier(o)
-            env[v] = o
-    return [read(v) for v in jaxpr.outvars]
-
-
-def _closed_barriered(closed, min_fanout, batch, *args):
-    return _eval_barriered(closed.jaxpr, closed.consts, args, min_fanout, batch)
-
-
-def barriered(fun, min_fanout: int, batch: int):
-    """``fun`` (already in ``(B,)``-component form) re-emitted with its shared intermediates
-    materialized once (see :func:`_eval_barriered`)."""
-
-    def wrapped(*args):
-        closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*args)
-        flat = jax.tree_util.tree_leaves(args)
-        outs = _eval_barriered(closed.jaxpr, closed.consts, flat, min_fanout, batch)
-        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), outs)
-
-    return wrapped
-
-
-def soa_batch(fun, in_batched, min_fanout: int | None = None):
-    """:func:`soa_vmap` plus the materialization pass: the fast batched form of a
-    single-vehicle ``fun`` (e.g. the ``step`` of ``make_step``) for your own ``lax.scan``.
-
-    Jit the caller with ``jax.jit(..., compiler_options=COMPILER_OPTIONS)``; without those
-    options XLA:CPU deletes the barriers and uses its slow fusion emitters (NOTES.md).
-    """
-    mf = DEFAULT_MIN_FANOUT if min_fanout is None else min_fanout
-    f = soa_vmap(fun, in_batched)
-
-    def wrapped(*args):
-        sizes = {jnp.shape(leaf)[-1] for a, b in zip(args, in_batched) if b for leaf in jax.tree_util.tree_leaves(a)}
-        if len(sizes) != 1:
-            raise ValueError(f"batched arguments must share one batch size (last axis), got {sorted(sizes)}")
-        return barriered(f, mf, sizes.pop())(*args) if mf else f(*args)
-
-    return wrapped
-
-
-# ----------------------------------------------------------------------------------------
-# simulate_batch: the public batched entry point
-# ----------------------------------------------------------------------------------------
-
-#: XLA options of the batched executables: keep ``optimization_barrier`` through fusion
-#: (XLA:CPU's ``cse_barrier_expander`` removes them otherwise) and use the classic loop
-#: emitter (the new CPU fusion emitters compiled the large fusions of the step into code
-#: ~500x slower; benchmarks/NOTES.md).
-COMPILER_OPTIONS = {"xla_disable_hlo_passes": "cse_barrier_expander", "xla_cpu_use_fusion_emitters": False}
-
-#: Default vehicles per chunk (per device): the scan over time runs chunk by chunk so a
-#: chunk's state and intermediates stay in cache (benchmarks/NOTES.md).
-DEFAULT_CHUNK = 4096
-
-#: Materialize intermediates used at least this many times (see :func:`_eval_barriered`).
-DEFAULT_MIN_FANOUT = 2
-
-LAYOUTS = ("soa", "vmap")
+__all__ = ["simulate_batch", "BatchFinal", "DEFAULT_CHUNK"]
 
 
 @_pytree_dc
@@ -501,160 +37,29 @@ class BatchFinal:
     flags: object
 
 
-def _body(step):
-    """One step of ``simulate``'s scan for one vehicle: (s, flags) -> (s', flags', out, idx, mode)."""
+def _chunk_fn(dt, n_steps, integrator, save_every, motor_limit, outputs, batch: Batch):
+    """The single-device, batch-last function of one chunk: ``(s0, [p], [k], maneuver, [p], [k]) -> result``."""
 
-    def one(s, fl, n, p, k):
-        s_next, out, idx, mode = step(s, n, p, k)
-        bad = ~_finite_state(s)
-        fl = fl | out.flags | jnp.where(bad, FLAG_NONFINITE, 0).astype(jnp.int32)
-        return s_next, fl, out.replace(flags=fl), idx, mode
+    def fn(*args):
+        s0, rest = args[0], list(args[1:])
+        p = rest.pop(0) if batch.params else None
+        k = rest.pop(0) if batch.gains else None
+        man = rest.pop(0)
+        p = rest.pop(0) if p is None else p
+        k = rest.pop(0) if k is None else k
+        summ = final_summary() if outputs == "final" else trajectory_summary()
+        res = rollout(man, s0, p, k, summ, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit,
+                      save_every=save_every, batch=batch)
+        if outputs == "final":
+            return BatchFinal(state=res.state, out=res.out, flags=res.out.flags)
+        return trajectory_from(res, dt, s0.x.dtype)
 
-    return one
-
-
-def _final_out(maneuver, dt, n_steps):
-    def fin(s, fl, p, k):
-        nN = jnp.asarray(n_steps, jnp.int32)
-        idx = maneuver.segment_index(nN - 1, dt)
-        t = jnp.asarray(n_steps, s.x.dtype) * jnp.asarray(dt, s.x.dtype)
-        out = maneuver.control(s, t, idx, p, k)
-        bad = ~_finite_state(s)
-        fl = fl | out.flags | jnp.where(bad, FLAG_NONFINITE, 0).astype(jnp.int32)
-        return out.replace(flags=fl), idx, maneuver.mode_at(idx)
-
-    return fin
-
-
-def _batched(fun, in_batched, layout, batch, min_fanout):
-    """Batch a single-vehicle ``fun`` over the last axis of the arguments flagged in ``in_batched``."""
-    if layout == "vmap":
-        axes = tuple(-1 if b else None for b in in_batched)
-        return jax.vmap(fun, in_axes=axes, out_axes=-1)
-    f = soa_vmap(fun, in_batched)
-    return barriered(f, min_fanout, batch) if min_fanout else f
-
-
-def _rollout_chunk(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, outputs, layout,
-                   pb, kb, min_fanout):
-    """All steps for one chunk of vehicles (batch last); single device."""
-    dtype = s0.x.dtype
-    B = s0.x.shape[-1]
-    step = make_step(maneuver, dt, integrator, motor_limit)
-    one = _batched(_body(step), (True, True, False, pb, kb), layout, B, min_fanout)
-    fin = _batched(_final_out(maneuver, dt, n_steps), (True, True, pb, kb), layout, B, 0)
-    flags0 = _batched(input_flags, (True, pb), layout, B, 0)(s0, p)
-    flags0 = jnp.broadcast_to(flags0, (B,)).astype(jnp.int32)
-
-    if outputs == "final":
-
-        def f(carry, n):
-            s, fl = carry
-            s, fl, _, _, _ = one(s, fl, n, p, k)
-            return (s, fl), None
-
-        (sN, flN), _ = lax.scan(f, (s0, flags0), jnp.arange(n_steps, dtype=jnp.int32))
-        outN, _, _ = fin(sN, flN, p, k)
-        return BatchFinal(state=sN, out=outN, flags=outN.flags)
-
-    def g(carry, n):
-        s, fl = carry
-        s2, fl2, out, idx, mode = one(s, fl, n, p, k)
-        return (s2, fl2), (s, out, idx, mode)
-
-    def block(carry, n0):
-        ns = n0 + jnp.arange(save_every, dtype=jnp.int32)
-        carry, ys = lax.scan(g, carry, ns)
-        return carry, jax.tree_util.tree_map(lambda a: a[0], ys)
-
-    starts = jnp.arange(n_steps // save_every, dtype=jnp.int32) * save_every
-    body = g if save_every == 1 else block
-    (sN, flN), (ss, outs, idxs, modes) = lax.scan(body, (s0, flags0), starts)
-    outN, idxN, modeN = fin(sN, flN, p, k)
-    cat = lambda a, b: jnp.concatenate([a, jnp.broadcast_to(b, a.shape[1:])[None]], axis=0)  # noqa: E731
-    states = jax.tree_util.tree_map(cat, ss, sN)
-    outs = jax.tree_util.tree_map(cat, outs, outN)
-    idxs = cat(jnp.broadcast_to(idxs, idxs.shape[:1] + (B,)), idxN)
-    modes = cat(jnp.broadcast_to(modes, modes.shape[:1] + (B,)), modeN)
-    nN = jnp.asarray(n_steps, jnp.int32)
-    ts = jnp.concatenate([starts, nN[None]]).astype(dtype) * jnp.asarray(dt, dtype)
-    ts = jnp.broadcast_to(ts[:, None], ts.shape + (B,))
-    return Trajectory(t=ts, state=states, mode=modes, segment=idxs, out=outs)
-
-
-def _to_chunks(tree, nc, chunk):
-    """(..., nc*chunk) -> (nc, ..., chunk)."""
-    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (nc, chunk)), -2, 0), tree)
-
-
-def _from_chunks(tree):
-    """(nc, ..., chunk) -> (..., nc*chunk)."""
-
-    def f(a):
-        a = jnp.moveaxis(a, 0, -2)
-        return a.reshape(a.shape[:-2] + (a.shape[-2] * a.shape[-1],))
-
-    return jax.tree_util.tree_map(f, tree)
-
-
-def _local_run(s0, maneuver, p, k, *, chunk, pb, kb, **kw):
-    """One device's share: its vehicles in chunks of ``chunk``, one after the other."""
-    B = s0.x.shape[-1]
-    nc = B // chunk
-    run = functools.partial(_rollout_chunk, maneuver=maneuver, pb=pb, kb=kb, **kw)
-    if nc == 1:
-        return run(s0, p=p, k=k)
-    xs = (_to_chunks(s0, nc, chunk), _to_chunks(p, nc, chunk) if pb else None, _to_chunks(k, nc, chunk) if kb else None)
-
-    def one_chunk(args):
-        sc, pc, kc = args
-        return run(sc, p=pc if pb else p, k=kc if kb else k)
-
-    return _from_chunks(lax.map(one_chunk, xs))
-
-
-def _spec(a, batched):
-    from jax.sharding import PartitionSpec as P
-
-    return P(*([None] * (jnp.ndim(a) - 1) + ["b"])) if batched else P()
-
-
-def _simulate_batch(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, outputs, layout, pb,
-                    kb, chunk, devices, min_fanout):
-    dtype = jnp.result_type(s0.x)
-    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
-    s0, p, k = cast(s0), cast(p), cast(k)
-    kw = dict(dt=dt, n_steps=n_steps, integrator=integrator, save_every=save_every, motor_limit=motor_limit,
-              outputs=outputs, layout=layout, chunk=chunk, pb=pb, kb=kb, min_fanout=min_fanout)
-    if len(devices) == 1:
-        return _local_run(s0, maneuver, p, k, **kw)
-    from jax.sharding import Mesh
-    from jax.sharding import PartitionSpec as P
-
-    mesh = Mesh(np.asarray(devices), ("b",))
-    specs_in = (
-        jax.tree_util.tree_map(lambda a: _spec(a, True), s0),
-        jax.tree_util.tree_map(lambda a: P(), maneuver),
-        jax.tree_util.tree_map(lambda a: _spec(a, pb), p),
-        jax.tree_util.tree_map(lambda a: _spec(a, kb), k),
-    )
-    out_shape = jax.eval_shape(lambda s, m, pp, kk: _local_run(s, m, pp, kk, **kw), s0, maneuver, p, k)
-    specs_out = jax.tree_util.tree_map(lambda a: _spec(a, True), out_shape)
-    f = jax.shard_map(lambda s, m, pp, kk: _local_run(s, m, pp, kk, **kw), mesh=mesh, in_specs=specs_in,
-                      out_specs=specs_out, check_vma=False)
-    return f(s0, maneuver, p, k)
-
-
-_simulate_batch = top_level_jit(
-    _simulate_batch,
-    static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "outputs", "layout", "pb", "kb",
-                     "chunk", "devices", "min_fanout"),
-    compiler_options=COMPILER_OPTIONS,
-)
+    return fn
 
 
 def _check_batched_tree(tree, name, single_check, B=None):
-    """Shapes of a batched (batch last) State/QuadParams/Gains; returns B."""
+    """Shapes of a batched (batch last) State/QuadParams/Gains; returns B.  ``single_check``
+    validates every vehicle's values (where they are concrete)."""
     leaves = jax.tree_util.tree_leaves(tree)
     sizes = {np.shape(a)[-1] if np.ndim(a) else None for a in leaves}
     if None in sizes or len(sizes) != 1:
@@ -663,7 +68,7 @@ def _check_batched_tree(tree, name, single_check, B=None):
     b = sizes.pop()
     if B is not None and b != B:
         raise ValueError(f"batched {name} has batch size {b}, but s0 has {B}")
-    single_check(jax.tree_util.tree_map(lambda a: a[..., 0], tree))  # vehicle 0 stands for the shapes
+    single_check(jax.tree_util.tree_map(lambda a: a[..., 0], tree))  # shapes, from vehicle 0
     return b
 
 
@@ -684,39 +89,39 @@ def simulate_batch(
     chunk_size: int | None = None,
     devices=None,
     layout: str = "soa",
-    min_fanout: int = DEFAULT_MIN_FANOUT,
+    min_fanout: int = 2,
 ):
     """Simulate a batch of vehicles at once: ``simulate`` with the batch as the LAST axis.
 
     Same closed loop, integrators and flags as :func:`~geoquad_jax.simulate` (eqs. 2-5 with
-    the controllers of eqs. 11, 19-23, 38-42); the single-vehicle step of ``make_step`` is
-    batched by a transformation (``layout="soa"``: component-wise struct-of-arrays, see
-    :func:`soa_vmap`; ``"vmap"``: plain ``jax.vmap``) -- the equations are not rewritten.
+    the controllers of eqs. 11, 19-23, 38-42): the single-vehicle step of ``make_step`` is
+    batched by a transformation (``layout="soa"``: component-wise struct-of-arrays;
+    ``"vmap"``: plain ``jax.vmap``), never rewritten.
 
     Args:
       s0: State with the batch last: x, v, omega ``(3, B)``, R ``(3, 3, B)``.
-      maneuver: a Maneuver or a command (shared by the batch).
+      maneuver: a Maneuver, a Segment or a command (shared by the batch).
       params, gains: shared (single-vehicle shapes), or per vehicle with the batch last
         when ``params_batched`` / ``gains_batched`` is True (e.g. m ``(B,)``, J ``(3, 3, B)``,
         kx ``(B,)`` or ``(3, B)``).
       dt, t_final, integrator, save_every, motor_limit: as for ``simulate``.
       outputs: ``"final"`` -> :class:`BatchFinal` (state, control and flags at ``t_final``;
         memory independent of the horizon) or ``"trajectory"`` -> ``Trajectory`` whose leaves
-        are those of ``jax.vmap(simulate, out_axes=-1)`` (t, mode, segment ``(N, B)``).
-      chunk_size: vehicles per chunk per device (default :data:`DEFAULT_CHUNK`); the scan over
-        time runs chunk after chunk so each chunk stays in cache.  The batch is padded to a
-        multiple of ``chunk * n_devices`` with copies of vehicle 0 (dropped from the result).
+        have time first and the batch last (t, mode, segment ``(N, B)``).
+      chunk_size: vehicles per chunk per device (default :data:`DEFAULT_CHUNK`, rounded up
+        to a multiple of 64); the scan over time runs chunk after chunk so each chunk stays
+        in cache.  Results do not depend on it, nor on the number of devices.
       devices: None (all local devices of the default backend), an int (the first n) or a
-        sequence of devices; the batch is split over them with ``shard_map``.  On a CPU,
-        ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before importing jax)
-        gives N host devices, one per core.
+        sequence of devices.  On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+        (set before importing jax) gives N host devices, one per core.
       layout: ``"soa"`` (default) or ``"vmap"``.
       min_fanout: (``"soa"``) materialize intermediates used this many times or more
         (0 disables); a speed knob, not a numerical one.
 
     Recompiles only when a static argument (maneuver structure, dt, t_final, integrator,
     outputs, shapes, dtypes, chunking, devices) changes; new states, gains or params reuse
-    the compiled executable.
+    the compiled executable.  Under an enclosing ``jax.jit``/``grad`` it runs inline on one
+    device.
     """
     maneuver = as_maneuver(maneuver)
     if not isinstance(s0, State):
@@ -735,73 +140,28 @@ def simulate_batch(
     if B < 1:
         raise ValueError("the batch is empty")
     if params_batched:
-        _check_batched_tree(params, "params", lambda t: validate_params(t), B)
+        _check_batched_tree(params, "params", validate_params, B)
     else:
         validate_params(params)
     if gains_batched:
-        _check_batched_tree(gains, "gains", lambda t: validate_gains(t), B)
+        _check_batched_tree(gains, "gains", validate_gains, B)
     else:
         validate_gains(gains)
     n_steps = validate_time(dt, t_final)
-    if integrator not in INTEGRATORS:
-        raise ValueError(f"unknown integrator {integrator!r}; choose one of {sorted(INTEGRATORS)}")
+    motor_limit = validate_options(integrator, save_every, n_steps, motor_limit)
     if outputs not in ("final", "trajectory"):
         raise ValueError(f"outputs must be 'final' or 'trajectory', got {outputs!r}")
-    if not isinstance(save_every, int) or save_every < 1 or n_steps % save_every:
-        raise ValueError(f"save_every must be a positive integer dividing n_steps = {n_steps}, got {save_every!r}")
-    if motor_limit is not None:
-        motor_limit = float(motor_limit)
-        if not motor_limit > 0:
-            raise ValueError(f"motor_limit must be > 0, got {motor_limit}")
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    if not isinstance(min_fanout, int) or min_fanout < 0:
-        raise ValueError(f"min_fanout must be an int >= 0, got {min_fanout!r}")
-    # strong-typed arrays of one dtype: Python floats (weak types) would retrace the jit
-    dtype = jnp.result_type(s0.x)
-    cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
-    s0, params, gains = cast(s0), cast(params), cast(gains)
-    devs = _devices(devices)
-    nd = len(devs)
-    per_dev = -(-B // nd)
-    chunk = DEFAULT_CHUNK if chunk_size is None else chunk_size
-    if not isinstance(chunk, int) or chunk < 1:
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
-    chunk = min(chunk, per_dev)
-    per_dev = -(-per_dev // chunk) * chunk
-    total = per_dev * nd
-    pad = total - B
-    if pad:
-        padf = lambda a: jnp.concatenate([a, jnp.repeat(a[..., :1], pad, axis=-1)], axis=-1)  # noqa: E731
-        s0 = jax.tree_util.tree_map(padf, s0)
-        if params_batched:
-            params = jax.tree_util.tree_map(padf, params)
-        if gains_batched:
-            gains = jax.tree_util.tree_map(padf, gains)
-    kw = dict(dt=float(dt), n_steps=n_steps, integrator=integrator, save_every=save_every, motor_limit=motor_limit,
-              outputs=outputs, pb=bool(params_batched), kb=bool(gains_batched), chunk=chunk, devices=devs,
-              min_fanout=min_fanout)
-    try:
-        res = _simulate_batch(s0, maneuver, params, gains, layout=layout, **kw)
-    except Unsupported as err:
-        import warnings
-
-        warnings.warn(f"simulate_batch: struct-of-arrays layout unavailable ({err}); using jax.vmap", stacklevel=2)
-        res = _simulate_batch(s0, maneuver, params, gains, layout="vmap", **kw)
-    if pad:
-        res = jax.tree_util.tree_map(lambda a: a[..., :B], res)
-    return res
-
-
-def _devices(devices):
-    if devices is None:
-        return tuple(jax.local_devices())
-    if isinstance(devices, int):
-        avail = jax.local_devices()
-        if not 1 <= devices <= len(avail):
-            raise ValueError(f"devices={devices}: there are {len(avail)} local devices")
-        return tuple(avail[:devices])
-    devs = tuple(devices)
-    if not devs:
-        raise ValueError("devices must not be empty")
-    return devs
+    batch = Batch(layout=layout, params=bool(params_batched), gains=bool(gains_batched), min_fanout=min_fanout)
+    check_commands(maneuver)
+    # strong-typed arrays of one dtype: Python floats (weak types) would retrace
+    dtype = jnp.result_type(s0.x)
+    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
+    fn = _chunk_fn(float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
+    key = ("simulate_batch", float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
+    bargs = (s0,) + ((params,) if batch.params else ()) + ((gains,) if batch.gains else ())
+    sargs = (maneuver,) + (() if batch.params else (params,)) + (() if batch.gains else (gains,))
+    return run_batched(fn, key, bargs, sargs, chunk=chunk_size, devices=devices)

@@ -15,7 +15,7 @@ import os
 
 
 def add_parser(subparsers):
-    from .cli import add_common
+    from .cli import add_common, nonneg_float, open_unit, positive_float
 
     p = subparsers.add_parser(
         "certify",
@@ -29,10 +29,12 @@ def add_parser(subparsers):
     g.add_argument("--paper", action="store_true", help="the paper's gains kx = 16 m, kv = 5.6 m, kR = 8.81, kOmega = 2.54")
     g.add_argument("--no-mass", action="store_true", help="with --paper: kx = 16, kv = 5.6 (DiffTune's reading)")
     for name in ("kx", "kv", "kR", "kOmega"):
-        g.add_argument(f"--{name}", type=float, default=None)
-    p.add_argument("--psi1", type=float, default=0.5, help="level psi1 in (0, 1) with Psi(R(0), Rc(0)) < psi1 (default 0.5)")
-    p.add_argument("--B", type=float, default=None, help="bound of eq. (25) on ||-m g e3 + m xd''|| (default 1.01 m g, hover)")
-    p.add_argument("--ev0", type=float, default=0.0, help="||e_v(0)|| (default 0)")
+        g.add_argument(f"--{name}", type=positive_float, default=None, help="(> 0)")
+    p.add_argument("--psi1", type=open_unit, default=0.5,
+                   help="level psi1 in (0, 1) with Psi(R(0), Rc(0)) < psi1 (default 0.5)")
+    p.add_argument("--B", type=positive_float, default=None,
+                   help="bound (> 0) of eq. (25) on ||-m g e3 + m xd''|| (default 1.01 m g, hover)")
+    p.add_argument("--ev0", type=nonneg_float, default=0.0, help="||e_v(0)|| >= 0 (default 0)")
     p.add_argument("--mode", choices=("position", "velocity"), default="position", help="Proposition 3 or 6")
     p.add_argument("--scale", choices=("attitude", "bandwidth", "all", "none"), default="attitude",
                    help="how to scale the gains when searching for the certifying factor: attitude = kR, kOmega "
@@ -42,26 +44,43 @@ def add_parser(subparsers):
     return p
 
 
+_GAIN_NAMES = ("kx", "kv", "kR", "kOmega")
+
+
+def _check_gain_args(args):
+    """The gain options are complete and consistent (before any computation)."""
+    from .cli import CLIError
+
+    given = {n: getattr(args, n) for n in _GAIN_NAMES}
+    from_paper = args.paper or all(v is None for v in given.values())
+    if not from_paper:
+        missing = [f"--{n}" for n, v in given.items() if v is None]
+        if missing:
+            raise CLIError(f"give all of --kx --kv --kR --kOmega, or --paper (missing {' '.join(missing)})")
+        if args.no_mass:
+            raise CLIError("--no-mass applies to the paper's gains only (--paper, or no --kx/--kv/--kR/--kOmega)")
+    return from_paper
+
+
 def _gains(args, params):
     from ._types import Gains
 
-    given = {n: getattr(args, n) for n in ("kx", "kv", "kR", "kOmega")}
-    if args.paper or all(v is None for v in given.values()):
+    vals = {}
+    if _check_gain_args(args):
         base = Gains.paper(params, mass_scaled=not args.no_mass)
-        vals = {n: float(getattr(base, n)) for n in given}
-    else:
-        vals = {}
-    for n, v in given.items():
-        if v is not None:
-            if not (math.isfinite(v) and v > 0):
-                raise SystemExit(f"geoquad certify: --{n} must be finite and > 0, got {v}")
-            vals[n] = v
-        elif n not in vals:
-            raise SystemExit(f"geoquad certify: give all of --kx --kv --kR --kOmega, or --paper (missing --{n})")
+        vals = {n: float(getattr(base, n)) for n in _GAIN_NAMES}
+    for n in _GAIN_NAMES:  # (finite and > 0: checked by argparse)
+        if getattr(args, n) is not None:
+            vals[n] = getattr(args, n)
     return Gains(**vals)
 
 
 def run(args):
+    from .cli import prepare_out
+
+    _check_gain_args(args)
+    if args.out:
+        prepare_out(args.out)
     import jax
 
     # the margin is a difference of large numbers (O(1e6) for the paper's gains): always float64
@@ -69,13 +88,9 @@ def run(args):
     from . import certificates as C
     from ._types import QuadParams
 
-    if not 0.0 < args.psi1 < 1.0:
-        raise SystemExit(f"geoquad certify: --psi1 must lie in (0, 1), got {args.psi1}")
     params = QuadParams.paper()
     gains = _gains(args, params)
     B = args.B if args.B is not None else 1.01 * float(params.m) * float(params.g)
-    if not B > 0:
-        raise SystemExit(f"geoquad certify: --B must be > 0, got {B}")
     mg = float(params.m) * float(params.g)
     prop = "3" if args.mode == "position" else "6"
     if args.mode == "position":
@@ -121,7 +136,6 @@ def run(args):
             print(f"  no factor up to 1e12 ({what}) certifies these gains")
             result["scale"] = {"scaling": args.scale, "lam": None}
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
         path = os.path.join(args.out, "certificate.json")
         with open(path, "w") as fh:
             json.dump(result, fh, indent=2)

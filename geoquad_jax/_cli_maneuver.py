@@ -9,7 +9,8 @@ NAMED = ("paper",)
 
 
 def add_parser(sub):
-    from .cli import add_common
+    from ._integrators import INTEGRATORS
+    from .cli import add_common, open_unit, positive_float
     from .controllers import THRUST_KINDS
 
     p = sub.add_parser(
@@ -18,9 +19,10 @@ def add_parser(sub):
         description="Simulate a named maneuver, write a Fig. 5-style PNG and print the errors at the end of each segment.",
     )
     p.add_argument("name", choices=NAMED, help="paper: the five-mode maneuver of Section 7")
-    p.add_argument("--dt", type=float, default=1e-3, help="step size [s] (default 1e-3)")
-    p.add_argument("--t-final", type=float, default=12.0, help="horizon [s] (default 12)")
-    p.add_argument("--integrator", default="rk4", help="rk4 | rkmk4 | euler (default rk4)")
+    p.add_argument("--dt", type=positive_float, default=1e-3, help="step size [s] (default 1e-3)")
+    p.add_argument("--t-final", type=positive_float, default=12.0,
+                   help="horizon [s], a whole number of steps --dt (default 12)")
+    p.add_argument("--integrator", default="rk4", choices=sorted(INTEGRATORS), help="(default rk4)")
     p.add_argument(
         "--thrust",
         default="projected",
@@ -29,9 +31,9 @@ def add_parser(sub):
     )
     p.add_argument(
         "--heading-tol",
-        type=float,
+        type=open_unit,
         default=None,
-        help="sine below which Proj[b1d] counts as degenerate (default: the Section 7 value, 0.1)",
+        help="sine in (0, 1) below which Proj[b1d] counts as degenerate (default: the Section 7 value, 0.1)",
     )
     p.add_argument("--unscaled-gains", action="store_true", help="kx = 16, kv = 5.6 instead of 16 m, 5.6 m")
     add_common(p)
@@ -40,6 +42,12 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    from .cli import check_steps, prepare_out
+
+    # every check before any computation (the simulation takes a while)
+    check_steps(args.dt, args.t_final)
+    prepare_out(args.out)
+
     import jax.numpy as jnp
     import numpy as np
 
@@ -55,7 +63,6 @@ def run(args) -> int:
     k = gq.Gains.paper(p, mass_scaled=not args.unscaled_gains, dtype=dtype)
     s0 = gq.State.hover(dtype=dtype)
     tr = gq.simulate(s0, man, p, k, dt=args.dt, t_final=args.t_final, integrator=args.integrator)
-    os.makedirs(args.out, exist_ok=True)
     rows = segment_end_table(tr, man)
     x3 = np.asarray(tr.state.x[:, 2])
     seg = np.asarray(tr.segment)

@@ -8,6 +8,9 @@ the 3rd, attitude mode R_d to the 2nd (Omega_d and its derivative).
 
 A command may carry ``params`` (any pytree of arrays); its callables are then called as
 ``fn(t, params)``.  ``params`` is a data leaf: it can be vmapped or differentiated.
+
+A command says WHAT to track; HOW (the control law and its options) is a controller value
+(``geoquad_jax.controllers``) that a :class:`~geoquad_jax.Segment` carries beside it.
 """
 
 from __future__ import annotations
@@ -20,9 +23,7 @@ import jax.numpy as jnp
 from jax.experimental.jet import jet
 
 from . import _so3
-from ._types import AttitudeRef, ControlOutput, Gains, PositionRef, QuadParams, State, VelocityRef, _pytree
-from .controllers import AttitudeThrust, attitude_control, position_control, velocity_control
-from .controllers._attitude import as_thrust
+from ._types import AttitudeRef, PositionRef, VelocityRef, _pytree
 
 __all__ = [
     "PositionCommand",
@@ -34,6 +35,7 @@ __all__ = [
     "MODE_POSITION",
     "MODE_VELOCITY",
     "MODE_NAMES",
+    "cast_tree",
 ]
 
 MODE_ATTITUDE, MODE_POSITION, MODE_VELOCITY = 0, 1, 2
@@ -106,38 +108,31 @@ def _bind(fn, params):
     return lambda t: jnp.asarray(fn(t, params))
 
 
-def _cast(tree, dtype):
+def cast_tree(tree, dtype):
+    """Every leaf of ``tree`` as an array of ``dtype``."""
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), tree)
-
-
-def _check_tol(tol):
-    if tol is not None and not (0 < float(tol) < 1):
-        raise ValueError(f"heading_tol must be in (0, 1) (a sine), got {tol}")
 
 
 def _set_fn(obj, name):
     object.__setattr__(obj, name, _fn(name, getattr(obj, name)))
 
 
-@_pytree(meta=("xd", "b1d", "heading_tol"))
+@_pytree(meta=("xd", "b1d"))
 class PositionCommand:
     """Position mode command (Section 5): ``xd(t) -> (3,)``, ``b1d(t) -> (3,)`` (default e1).
 
-    Sampled with derivatives: x_d to the 4th, b1d to the 2nd.  ``heading_tol``: below this
-    sine of the angle between b1d and b3c, Proj[b1d] (eq. 36) counts as degenerate and the
-    flagged fallback of :func:`~geoquad_jax.computed_attitude` is used (default sqrt(eps)).
+    Sampled with derivatives: x_d to the 4th, b1d to the 2nd (what the exact Omega_c and
+    its derivative need).  Controlled by :class:`~geoquad_jax.PositionControl`.
     """
 
     xd: Callable
     b1d: Callable = field(default_factory=lambda: _const((1.0, 0.0, 0.0)))
     params: Any = None
-    heading_tol: float | None = None
     mode = MODE_POSITION
 
     def __post_init__(self):
         _set_fn(self, "xd")
         _set_fn(self, "b1d")
-        _check_tol(self.heading_tol)
 
     def sample(self, t) -> PositionRef:
         x = taylor(_bind(self.xd, self.params), t, 4)
@@ -146,58 +141,45 @@ class PositionCommand:
             xd=x[0], xd_dot=x[1], xd_ddot=x[2], xd_dddot=x[3], xd_ddddot=x[4], b1d=b[0], b1d_dot=b[1], b1d_ddot=b[2]
         )
 
-    def control(self, s: State, t, p: QuadParams, k: Gains) -> ControlOutput:
-        return position_control(s, _cast(self.sample(t), s.x.dtype), p, k, self.heading_tol)
 
-
-@_pytree(meta=("vd", "b1d", "heading_tol"))
+@_pytree(meta=("vd", "b1d"))
 class VelocityCommand:
     """Velocity mode command (Section 6): ``vd(t) -> (3,)``, ``b1d(t) -> (3,)`` (default e1).
 
-    ``heading_tol`` as for :class:`PositionCommand` (eq. 52)."""
+    Sampled with derivatives: v_d to the 3rd, b1d to the 2nd.  Controlled by
+    :class:`~geoquad_jax.VelocityControl`."""
 
     vd: Callable
     b1d: Callable = field(default_factory=lambda: _const((1.0, 0.0, 0.0)))
     params: Any = None
-    heading_tol: float | None = None
     mode = MODE_VELOCITY
 
     def __post_init__(self):
         _set_fn(self, "vd")
         _set_fn(self, "b1d")
-        _check_tol(self.heading_tol)
 
     def sample(self, t) -> VelocityRef:
         v = taylor(_bind(self.vd, self.params), t, 3)
         b = taylor(_bind(self.b1d, self.params), t, 2)
         return VelocityRef(vd=v[0], vd_dot=v[1], vd_ddot=v[2], vd_dddot=v[3], b1d=b[0], b1d_dot=b[1], b1d_ddot=b[2])
 
-    def control(self, s: State, t, p: QuadParams, k: Gains) -> ControlOutput:
-        return velocity_control(s, _cast(self.sample(t), s.x.dtype), p, k, self.heading_tol)
 
-
-@_pytree(meta=("Rd", "thrust", "x3d"))
+@_pytree(meta=("Rd", "x3d"))
 class AttitudeCommand:
-    """Attitude mode command (Section 4): ``Rd(t) -> (3, 3)`` and a thrust law.
+    """Attitude mode command (Section 4): ``Rd(t) -> (3, 3)`` and, optionally, an altitude
+    command ``x3d`` (a number or a callable of t) for the altitude thrust laws (eq. 15).
 
-    thrust: an :class:`AttitudeThrust`, one of ``"eq15"`` (Prop. 2, guarded), ``"projected"``,
-    ``"hover"``, or a number (constant thrust).  ``x3d``: the altitude command for the
-    altitude laws, a number or a callable of t (required by ``"eq15"`` and ``"projected"``).
-    Omega_d = (R_d^T R_d')^vee and its derivative come from Taylor-mode AD of ``Rd``.
+    Omega_d = (R_d^T R_d')^vee and its derivative come from Taylor-mode AD of ``Rd``.  The
+    thrust law is the controller's (:class:`~geoquad_jax.AttitudeControl`), not the command's.
     """
 
     Rd: Callable
-    thrust: Any = "eq15"
     x3d: Any = None
     params: Any = None
     mode = MODE_ATTITUDE
 
     def __post_init__(self):
         _set_fn(self, "Rd")
-        th = as_thrust(self.thrust)
-        object.__setattr__(self, "thrust", th)
-        if th.needs_altitude and self.x3d is None:
-            raise ValueError(f"AttitudeCommand with thrust {th.kind!r} needs an altitude command x3d= (number or callable)")
         if self.x3d is not None:
             _set_fn(self, "x3d")
 
@@ -212,6 +194,3 @@ class AttitudeCommand:
         else:
             h = taylor(_bind(self.x3d, self.params), t, 2)
         return AttitudeRef(Rd=Rd, Omegad=Omegad, Omegad_dot=Omegad_dot, x3d=h[0], x3d_dot=h[1], x3d_ddot=h[2])
-
-    def control(self, s: State, t, p: QuadParams, k: Gains) -> ControlOutput:
-        return attitude_control(s, _cast(self.sample(t), s.x.dtype), p, k, thrust=self.thrust)

@@ -1,35 +1,44 @@
 """Hybrid flight maneuvers (Section 3): a schedule of flight-mode segments.
 
-A :class:`Maneuver` is a time-ordered list of :class:`Segment` s, each a start time and a
-command (position, velocity or attitude).  Inside ``simulate`` the active segment is
-chosen by ``lax.switch`` on its index, computed from the integer step counter (never
-Python control flow on traced values).  Switching happens at step boundaries: segment
-``i`` is active from the first step ``n`` with ``n dt >= t_start_i`` (to a 1e-9 relative
-tolerance), so an integrator step never straddles a switch.
+A :class:`Segment` carries a start time, a command (what to track: a position, velocity or
+attitude command) and a controller (how: :class:`~geoquad_jax.PositionControl`,
+:class:`~geoquad_jax.VelocityControl` or :class:`~geoquad_jax.AttitudeControl`, with their
+options; default: the command mode's default law).  A :class:`Maneuver` is a time-ordered
+tuple of segments.  Inside a rollout the active segment is chosen by ``lax.switch`` on its
+index, computed from the integer step counter (never Python control flow on traced values).
+Switching happens at step boundaries: segment ``i`` is active from the first step ``n``
+with ``n dt >= t_start_i`` (to a 1e-9 relative tolerance), so an integrator step never
+straddles a switch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._commands import MODE_NAMES, AttitudeCommand, PositionCommand, VelocityCommand
+from ._commands import MODE_NAMES, AttitudeCommand, PositionCommand, VelocityCommand, cast_tree
+from .controllers import DEFAULT_CONTROLLERS, AttitudeControl, PositionControl, VelocityControl
 
 __all__ = ["Segment", "Maneuver", "as_maneuver"]
 
 _COMMANDS = (PositionCommand, VelocityCommand, AttitudeCommand)
+_CONTROLLERS = (PositionControl, VelocityControl, AttitudeControl)
 
 
 @dataclass(frozen=True)
 class Segment:
-    """One flight-mode segment: active from ``t_start`` until the next segment starts."""
+    """One flight-mode segment: ``command`` tracked by ``controller`` from ``t_start`` until
+    the next segment starts.  ``controller=None``: the default law of the command's mode."""
 
     t_start: float
     command: Any
+    controller: Any = None
 
     def __post_init__(self):
         if not isinstance(self.command, _COMMANDS):
@@ -37,6 +46,19 @@ class Segment:
                 "Segment.command must be a PositionCommand, VelocityCommand or AttitudeCommand, "
                 f"got {type(self.command).__name__}"
             )
+        mode = MODE_NAMES[self.command.mode]
+        ctrl = DEFAULT_CONTROLLERS[mode]() if self.controller is None else self.controller
+        if not isinstance(ctrl, _CONTROLLERS):
+            raise TypeError(f"Segment.controller must be a PositionControl, VelocityControl or AttitudeControl, "
+                            f"got {type(ctrl).__name__}")
+        if ctrl.mode != mode:
+            raise ValueError(f"a {type(self.command).__name__} needs a {mode} controller, got {type(ctrl).__name__}")
+        if isinstance(ctrl, AttitudeControl) and ctrl.thrust.needs_altitude and self.command.x3d is None:
+            raise ValueError(
+                f"the attitude thrust law {ctrl.thrust.kind!r} tracks an altitude: give the AttitudeCommand an "
+                "x3d= (number or callable), or choose AttitudeControl(thrust='hover' | 'waypoint' | a number)"
+            )
+        object.__setattr__(self, "controller", ctrl)
         try:
             t = float(self.t_start)
         except TypeError as err:
@@ -45,12 +67,45 @@ class Segment:
             raise ValueError(f"Segment.t_start must be finite, got {t}")
         object.__setattr__(self, "t_start", t)
 
+    @property
+    def mode(self) -> int:
+        return self.command.mode
+
+    def control(self, s, t, p, k):
+        """The controller's output for the command sampled at ``t`` (cast to the state's dtype)."""
+        return self.controller(s, cast_tree(self.command.sample(t), s.x.dtype), p, k)
+
+
+def _resolve_waypoints(segments):
+    """Fill each ``AttitudeThrust("waypoint")`` whose waypoint is a rule: ``"next"`` (or None)
+    takes the next position segment's x_d at its start, ``"previous"`` the preceding position
+    segment's x_d at this segment's start (how the authors' Section 7 simulation sets x_c)."""
+    out = list(segments)
+    for i, seg in enumerate(out):
+        c = seg.controller
+        if not (isinstance(c, AttitudeControl) and c.thrust.kind == "waypoint" and not isinstance(c.thrust.waypoint,
+                                                                                                 tuple)):
+            continue
+        rule = c.thrust.waypoint or "next"
+        pos = [j for j, s in enumerate(out) if isinstance(s.command, PositionCommand)]
+        src = next((j for j in pos if j > i), None) if rule == "next" else next((j for j in pos[::-1] if j < i), None)
+        if src is None:
+            raise ValueError(f"segment {i}: the 'waypoint' attitude thrust (rule {rule!r}) has no {rule} position "
+                             "segment to take x_c from; give waypoint=(x, y, z)")
+        t = out[src].t_start if rule == "next" else seg.t_start
+        with jax.ensure_compile_time_eval():
+            xd = np.asarray(out[src].command.sample(jnp.asarray(t, jnp.result_type(float))).xd, float)
+        thrust = dataclasses.replace(c.thrust, waypoint=tuple(float(v) for v in xd))
+        out[i] = Segment(seg.t_start, seg.command, AttitudeControl(thrust=thrust))
+    return tuple(out)
+
 
 class Maneuver:
-    """A hybrid schedule: ``Maneuver([Segment(0.0, cmd_a), Segment(4.0, cmd_b), ...])``.
+    """A hybrid schedule: ``Maneuver([Segment(0.0, cmd_a), Segment(4.0, cmd_b, ctrl_b), ...])``.
 
     The first segment must start at t = 0 and start times must increase strictly.
-    A Maneuver is a pytree: the commands' ``params`` are its leaves, the rest is static.
+    A Maneuver is a pytree: the commands' ``params`` are its leaves; start times, command
+    callables and controllers are static (part of the tree structure).
     """
 
     def __init__(self, segments: Sequence[Segment], name: str | None = None):
@@ -66,7 +121,7 @@ class Maneuver:
         for a, b in zip(ts, ts[1:]):
             if not b > a:
                 raise ValueError(f"segment start times must increase strictly, got {ts}")
-        self.segments = segments
+        self.segments = _resolve_waypoints(segments)
         self.name = name
 
     @property
@@ -76,6 +131,10 @@ class Maneuver:
     @property
     def commands(self):
         return tuple(s.command for s in self.segments)
+
+    @property
+    def controllers(self):
+        return tuple(s.controller for s in self.segments)
 
     @property
     def modes(self) -> tuple[int, ...]:
@@ -97,10 +156,10 @@ class Maneuver:
 
     def control(self, s, t, idx, p, k):
         """Controller output of the segment ``idx`` at state ``s`` and time ``t``."""
-        cmds = self.commands
-        if len(cmds) == 1:
-            return cmds[0].control(s, t, p, k)
-        branches = [lambda s, t, p, k, c=c: c.control(s, t, p, k) for c in cmds]
+        segs = self.segments
+        if len(segs) == 1:
+            return segs[0].control(s, t, p, k)
+        branches = [lambda s, t, p, k, g=g: g.control(s, t, p, k) for g in segs]
         return jax.lax.switch(idx, branches, s, t, p, k)
 
     def mode_at(self, idx):
@@ -110,18 +169,22 @@ class Maneuver:
         parts = ", ".join(f"{s.t_start:g}: {MODE_NAMES[s.command.mode]}" for s in self.segments)
         return f"Maneuver({self.name + ': ' if self.name else ''}{parts})"
 
-    # pytree protocol
+    # pytree protocol: the commands are the children (their params are the leaves)
     def _flatten(self):
-        return self.commands, (self.t_starts, self.name)
+        return self.commands, (self.t_starts, self.controllers, self.name)
 
     @classmethod
     def _unflatten(cls, aux, children):
-        t_starts, name = aux
+        t_starts, controllers, name = aux
         obj = object.__new__(cls)
-        obj.segments = tuple(Segment.__new__(Segment) for _ in children)
-        for seg, t, c in zip(obj.segments, t_starts, children):
+        segs = []
+        for t, c, ctrl in zip(t_starts, children, controllers):
+            seg = object.__new__(Segment)
             object.__setattr__(seg, "t_start", t)
             object.__setattr__(seg, "command", c)
+            object.__setattr__(seg, "controller", ctrl)
+            segs.append(seg)
+        obj.segments = tuple(segs)
         obj.name = name
         return obj
 
@@ -130,9 +193,13 @@ jax.tree_util.register_pytree_node(Maneuver, lambda m: m._flatten(), Maneuver._u
 
 
 def as_maneuver(m) -> Maneuver:
-    """A Maneuver, or a single command wrapped as a one-segment Maneuver."""
+    """A Maneuver; a Segment or a single command (default controller) wrapped as a one-segment Maneuver."""
     if isinstance(m, Maneuver):
         return m
+    if isinstance(m, Segment):
+        if m.t_start != 0.0:
+            raise ValueError(f"a single Segment must start at t = 0, got {m.t_start}")
+        return Maneuver([m])
     if isinstance(m, _COMMANDS):
         return Maneuver([Segment(0.0, m)])
-    raise TypeError(f"expected a Maneuver or a command, got {type(m).__name__}")
+    raise TypeError(f"expected a Maneuver, a Segment or a command, got {type(m).__name__}")

@@ -3,7 +3,7 @@
 All functions act on one vehicle: vectors have shape ``(3,)`` and matrices ``(3, 3)``.
 Batching is by ``jax.vmap``.  The small products are written as broadcast-multiply-sum
 (not ``dot_general``) so that, once vmapped with the batch as the last axis, XLA sees
-flat element-wise arrays over the batch (the struct-of-arrays layout of DESIGN.md).
+flat element-wise arrays over the batch (the struct-of-arrays layout; docs/equations.md).
 
 Every division by a norm that can vanish uses the double-``where`` form, so ``jax.grad``
 and ``jax.jvp`` (to any order used here) are finite where the value is.

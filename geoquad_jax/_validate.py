@@ -14,7 +14,8 @@ import numpy as np
 from . import _so3
 from ._types import FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, Gains, QuadParams, State
 
-__all__ = ["validate_state", "validate_params", "validate_gains", "validate_time", "rotation_tol", "input_flags"]
+__all__ = ["validate_state", "validate_params", "validate_gains", "validate_time", "validate_options", "rotation_tol",
+           "input_flags"]
 
 
 def _concrete(*xs):
@@ -114,6 +115,26 @@ def validate_time(dt, t_final) -> int:
     if abs(n * dt - t_final) > 1e-9 * max(1.0, t_final) + 1e-6 * dt:
         raise ValueError(f"t_final = {t_final} is not a whole number of steps dt = {dt} (t_final/dt = {t_final / dt})")
     return n
+
+
+def validate_options(integrator: str, save_every: int, n_steps: int, motor_limit):
+    """The integrator name, ``save_every`` (a positive divisor of n_steps) and ``motor_limit``
+    (None or > 0); returns motor_limit as a float or None."""
+    from ._integrators import INTEGRATORS
+
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {sorted(INTEGRATORS)}")
+    if isinstance(save_every, bool) or not isinstance(save_every, int) or save_every < 1 or n_steps % save_every:
+        raise ValueError(f"save_every must be a positive integer dividing n_steps = {n_steps}, got {save_every!r}")
+    if motor_limit is None:
+        return None
+    try:
+        motor_limit = float(motor_limit)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"motor_limit must be a number or None, got {motor_limit!r}") from err
+    if not (np.isfinite(motor_limit) and motor_limit > 0):
+        raise ValueError(f"motor_limit must be finite and > 0, got {motor_limit}")
+    return motor_limit
 
 
 def input_flags(s: State, p: QuadParams):

@@ -1,6 +1,6 @@
 """Stability certificates: the sufficient conditions of Propositions 1, 3 and 6, as functions.
 
-Proposition 3 (position mode, eqs. 26-33, with the repairs of READING-NOTES.md):
+Proposition 3 (position mode, eqs. 26-33, read as docs/reading-notes.md explains):
 
     Psi(R(0), Rc(0)) < psi1 < 1,          alpha = sqrt(psi1 (2 - psi1)),
     e_vmax = max(||e_v(0)||, B / (kv (1 - alpha))),
@@ -58,6 +58,9 @@ __all__ = [
     "prop1_contains",
     "prop3_region_bound",
     "prop3_region_contains",
+    "REGIONS",
+    "certified_regions",
+    "prop1_omega_bound",
     "required_B",
     "default_B",
     "scalar_gains",
@@ -349,10 +352,17 @@ def prop6_certificate(gains: Gains, params: QuadParams, psi1=0.5, B=None) -> Cer
 # ------------------------------------------------------------------ regions of attraction
 
 
+def _eomega2_bound(kR_min, lmax, top, Psi0):
+    """``(2 / lmax(J)) kR (top - Psi0)``: the bound on ||e_Omega(0)||^2 of eq. (13) (top = 2),
+    (33)/(49) (top = psi1) and (35)/(51) (top = 2).  Plain arithmetic, so it serves numpy
+    (float64 basin data) and jnp (differentiable certificates) alike: the one copy."""
+    return 2.0 / lmax * kR_min * (top - Psi0)
+
+
 def prop1_bound(kR, J, Psi0):
     """Right side of eq. (13): ``(2 / lmax(J)) kR (2 - Psi(R(0), Rd(0)))``, the bound on ||e_Omega(0)||^2."""
     _, lmax = _J_eigs(jnp.asarray(J))
-    return 2.0 / lmax * jnp.min(jnp.asarray(kR)) * (2.0 - Psi0)
+    return _eomega2_bound(jnp.min(jnp.asarray(kR)), lmax, 2.0, Psi0)
 
 
 def prop1_contains(Psi0, eOmega0, kR, J):
@@ -365,7 +375,7 @@ def prop1_contains(Psi0, eOmega0, kR, J):
 def prop3_region_bound(kR, J, Psi0, psi1):
     """Right side of eq. (33) (and (49)): ``(2 / lmax(J)) kR (psi1 - Psi(R(0), Rc(0)))``."""
     _, lmax = _J_eigs(jnp.asarray(J))
-    return 2.0 / lmax * jnp.min(jnp.asarray(kR)) * (psi1 - Psi0)
+    return _eomega2_bound(jnp.min(jnp.asarray(kR)), lmax, psi1, Psi0)
 
 
 def prop3_region_contains(Psi0, eOmega0, kR, J, psi1):
@@ -373,6 +383,48 @@ def prop3_region_contains(Psi0, eOmega0, kR, J, psi1):
     eOmega0 = jnp.asarray(eOmega0)
     n2 = jnp.sum(eOmega0**2, axis=-1)
     return (Psi0 < psi1) & (psi1 < 1.0) & (n2 < prop3_region_bound(kR, J, Psi0, psi1))
+
+
+#: the certified initial-condition regions a basin study reports per mode ("prop3|prop4":
+#: the almost-global union of Props. 3 and 4; likewise 6 and 7)
+REGIONS = {
+    "attitude": ("prop1",),
+    "position": ("prop3", "prop4", "prop3|prop4"),
+    "velocity": ("prop6", "prop7", "prop6|prop7"),
+}
+
+
+def prop1_omega_bound(psi, lam_max, kR):
+    """The largest ||e_Omega(0)|| allowed by eq. (13): ``sqrt(2 kR (2 - Psi) / lambda_max(J))`` (numpy)."""
+    return np.sqrt(np.maximum(_eomega2_bound(float(np.min(kR)), float(lam_max), 2.0, np.asarray(psi, float)), 0.0))
+
+
+def certified_regions(mode: str, psi0, eomega0, lam_max: float, kR, psi1: float) -> dict:
+    """Which samples start inside each region of ``REGIONS[mode]`` (numpy bool arrays, float64).
+
+    Initial-condition tests on (Psi(R(0), R_c(0)), ||e_Omega(0)||) only, with R_c = R_d in
+    attitude mode; the gain conditions (27)-(32), (46)-(48) are the certificates above.
+    Prop. 1 (12)-(13): Psi < 2, ||e_Omega||^2 < c (2 - Psi), c = 2 kR / lambda_max(J);
+    Props. 3 / 6 (26)+(33) / (45)+(49): Psi < psi1 < 1, ||e_Omega||^2 < c (psi1 - Psi);
+    Props. 4 / 7 (34)-(35) / (50)-(51): 1 <= Psi < 2, ||e_Omega||^2 < c (2 - Psi).
+    A diagonal kR is reduced to its smallest entry (conservative: kR Psi >= min(kR) Psi in
+    the Lyapunov function's lower bound).
+    """
+    if mode not in REGIONS:
+        raise ValueError(f"mode must be one of {sorted(REGIONS)}, got {mode!r}")
+    if not 0.0 < psi1 < 1.0:
+        raise ValueError(f"psi1 must be in (0, 1), got {psi1}")
+    psi = np.asarray(psi0, np.float64)
+    w2 = np.asarray(eomega0, np.float64) ** 2
+    kR = float(np.min(np.asarray(kR, np.float64)))
+    almost = (psi < 2.0) & (w2 < _eomega2_bound(kR, float(lam_max), 2.0, psi))  # (12)-(13), (35), (51)
+    local = (psi < psi1) & (w2 < _eomega2_bound(kR, float(lam_max), psi1, psi))  # (26)+(33), (45)+(49)
+    upper = almost & (psi >= 1.0)  # (34)-(35), (50)-(51)
+    if mode == "attitude":
+        return {"prop1": almost}
+    if mode == "position":
+        return {"prop3": local, "prop4": upper, "prop3|prop4": local | upper}
+    return {"prop6": local, "prop7": upper, "prop6|prop7": local | upper}
 
 
 # ------------------------------------------------------------------------------ B of (25)

@@ -2,23 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 
 from . import _so3
 from ._commands import AttitudeCommand, PositionCommand, VelocityCommand
 from ._maneuver import Maneuver, Segment
+from .controllers import AttitudeControl, PositionControl, VelocityControl
 
 __all__ = ["paper_section7", "hover", "SECTION7_X3D", "SECTION7_HEADING_TOL"]
 
-# Altitude commands for the attitude segments, which the paper does not print: each holds
-# the altitude that the preceding segment's command reaches at the switch
-# (x3d(4) = -0.1 * 4 = -0.4 for (b), from v_d of (a); x3d(8) = 0 for (d), from x_d of (c)).
+# Altitude commands for the attitude segments under the altitude thrust laws ("eq15",
+# "projected"), which the paper does not print: each holds the altitude that the preceding
+# segment's command reaches at the switch (x3d(4) = -0.1 * 4 = -0.4 for (b), from v_d of (a);
+# x3d(8) = 0 for (d), from x_d of (c)).  The default "waypoint" law does not use them.
 SECTION7_X3D = {"b": -0.4, "d": 0.0}
 
-# As printed, segment (c) starts ~5 m ahead of x_d(6) = 8 m and the commanded force turns
-# b3c within a few degrees of b1d = e1; it then passes (almost) through b1d at t ~ 6.08 s,
-# where Proj[b1d] of eq. (36) is undefined and the exact Omega_c grows like 1/sin.  The
-# reproduction treats sin(b3c, b1d) < 0.1 as degenerate (flagged fallback heading).
+# With the "projected" thrust (the vertical part of eq. 19) the vehicle keeps its forward
+# speed through the flip of (b) and starts (c) ~5 m ahead of x_d(6) = 8 m; the commanded
+# force then turns b3c within a few degrees of b1d = e1 and passes (almost) through it at
+# t ~ 6.08 s, where Proj[b1d] of eq. (36) is undefined and the exact Omega_c grows like
+# 1/sin.  That variant needs sin(b3c, b1d) < 0.1 treated as degenerate (flagged fallback
+# heading); the default "waypoint" thrust does not come near the singularity.
 SECTION7_HEADING_TOL = 0.1
 
 
@@ -46,7 +52,7 @@ def _xd_e(t):
     return jnp.stack([20.0 - 5.0 / 3.0 * t, z, z])
 
 
-def paper_section7(thrust="projected", heading_tol: float | None = SECTION7_HEADING_TOL) -> Maneuver:
+def paper_section7(thrust="waypoint", heading_tol: float | None = None) -> Maneuver:
     """Section 7's five-mode maneuver, exactly as printed (t in [0, 12]):
 
     (a) velocity, t in [0, 4):  v_d = [1 + 0.5 t, 0.2 sin(2 pi t), -0.1], b1d = e1
@@ -55,20 +61,32 @@ def paper_section7(thrust="projected", heading_tol: float | None = SECTION7_HEAD
     (d) attitude, t in [8, 9):  R_d = exp(2 pi (t - 8) hat(e1))  (360 deg about e1)
     (e) position, t in [9, 12]: x_d = [20 - 5t/3, 0, 0], b1d = e2
 
-    ``thrust`` is the attitude-mode thrust law of (b) and (d) (the paper leaves it open;
-    default ``"projected"``, the bounded alternative to eq. (15), which loses about the
-    paper's "1 meter" of altitude in (b); see :class:`~geoquad_jax.AttitudeThrust`), with the
-    altitude commands of :data:`SECTION7_X3D`.  ``heading_tol``: see
-    :data:`SECTION7_HEADING_TOL` (``None`` gives the bare eq. (36), which diverges in (c)).
-    Initial state: x = v = Omega = 0, R = I.
+    ``thrust`` is the attitude-mode thrust law of (b) and (d), which the paper does not
+    print.  The default ``"waypoint"`` is what the authors' own simulation of this maneuver
+    uses: eq. (19) toward a frozen waypoint x_c, which that simulation sets to x_d of segment
+    (c) at the switch next to it: x_c = x_d(6) = [8, 0, 0] in (b) (the next position
+    segment's x_d at its start) and x_c = x_d(8) = [6, 0, 0] in (d) (the preceding position
+    segment's x_d at the switch).  Both are taken from the maneuver (waypoint rules "next"
+    and "previous" of :class:`~geoquad_jax.AttitudeThrust`), not typed in.
+    The other kinds (``"projected"``, ``"eq15"``, ``"hover"``, a number) use the altitude
+    commands of :data:`SECTION7_X3D`.  ``heading_tol``: the eq. (36)/(52) tolerance of the
+    position and velocity segments (None: the bare eq. 36; the ``"projected"`` variant
+    needs :data:`SECTION7_HEADING_TOL`).  Initial state: x = v = Omega = 0, R = I.
     """
+    att_b = att_d = AttitudeControl(thrust=thrust)
+    if att_b.thrust.kind == "waypoint" and att_b.thrust.waypoint is None:
+        att_b = AttitudeControl(thrust=dataclasses.replace(att_b.thrust, waypoint="next"))
+        att_d = AttitudeControl(thrust=dataclasses.replace(att_d.thrust, waypoint="previous"))
+    alt = att_b.thrust.needs_altitude
+    vel = VelocityControl(heading_tol=heading_tol)
+    pos = PositionControl(heading_tol=heading_tol)
     return Maneuver(
         [
-            Segment(0.0, VelocityCommand(vd=_vd_a, b1d=(1.0, 0.0, 0.0), heading_tol=heading_tol)),
-            Segment(4.0, AttitudeCommand(Rd=_Rd_b, thrust=thrust, x3d=SECTION7_X3D["b"])),
-            Segment(6.0, PositionCommand(xd=_xd_c, b1d=(1.0, 0.0, 0.0), heading_tol=heading_tol)),
-            Segment(8.0, AttitudeCommand(Rd=_Rd_d, thrust=thrust, x3d=SECTION7_X3D["d"])),
-            Segment(9.0, PositionCommand(xd=_xd_e, b1d=(0.0, 1.0, 0.0), heading_tol=heading_tol)),
+            Segment(0.0, VelocityCommand(vd=_vd_a, b1d=(1.0, 0.0, 0.0)), vel),
+            Segment(4.0, AttitudeCommand(Rd=_Rd_b, x3d=SECTION7_X3D["b"] if alt else None), att_b),
+            Segment(6.0, PositionCommand(xd=_xd_c, b1d=(1.0, 0.0, 0.0)), pos),
+            Segment(8.0, AttitudeCommand(Rd=_Rd_d, x3d=SECTION7_X3D["d"] if alt else None), att_d),
+            Segment(9.0, PositionCommand(xd=_xd_e, b1d=(0.0, 1.0, 0.0)), pos),
         ],
         name="paper_section7",
     )
@@ -76,5 +94,6 @@ def paper_section7(thrust="projected", heading_tol: float | None = SECTION7_HEAD
 
 def hover(x=(0.0, 0.0, 0.0), b1d=(1.0, 0.0, 0.0), heading_tol: float | None = None) -> Maneuver:
     """Position mode holding a constant point with a constant heading (``heading_tol``: see
-    :class:`~geoquad_jax.PositionCommand`)."""
-    return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d), heading_tol=heading_tol))], name="hover")
+    :class:`~geoquad_jax.PositionControl`)."""
+    return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d)), PositionControl(heading_tol=heading_tol))],
+                    name="hover")

@@ -34,7 +34,7 @@ def one(mode, batch, steps, per_axis, x64, integrator, layout="soa"):
     g = S.circle_group(tuple(np.linspace(0.5, 3.0, batch).tolist()), t_final=steps * dt)
     dtype = jnp.float64 if x64 else jnp.float32
     f = L.make_task_loss([g], dt, L.Weights(), remat=(mode == "reverse"), integrator=integrator, layout=layout)
-    from geoquad_jax._batch import COMPILER_OPTIONS
+    from geoquad_jax._parallel import COMPILER_OPTIONS
     data = L.task_data([g], dtype)
     th = L.gains_to_theta(gq.Gains.paper(), per_axis=per_axis, dtype=dtype)
     if mode == "primal":

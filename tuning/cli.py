@@ -11,44 +11,91 @@ Examples::
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 
 
+# the default horizons [s] of make_task's groups (scenarios.py), for the --dt check before any
+# computation; section7 keeps its 12 s maneuver whatever --t-final says
+_TASK_HORIZONS = {"hover": (4.0,), "circle": (10.0,), "figure8": (10.0,), "section7": (12.0,),
+                  "mixed": (4.0, 10.0), "difftune": (10.0,)}
+_FIXED_HORIZON = ("section7",)
+
+
+def _seed(s) -> int:
+    import argparse
+
+    from geoquad_jax.cli import nonneg_int
+
+    v = nonneg_int(s)
+    if v >= 2**31 - 2000:  # (the held-out split and the groups add offsets to the seed)
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**31 - 2000), got {s!r}")
+    return v
+
+
 def add_parser(subparsers):
-    from geoquad_jax.cli import add_common
+    from geoquad_jax.cli import add_common, float_range, fraction, open_unit, positive_float, positive_int
 
     p = subparsers.add_parser("tune", help="tune kx, kv, kR, kOmega by gradients through rollouts",
                               description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
     from .scenarios import TASKS
 
     p.add_argument("--task", choices=TASKS, default="circle")
-    p.add_argument("--speed", type=float, nargs="+", default=None, help="circle / figure-eight speed(s) [m/s]")
-    p.add_argument("--iterations", type=int, default=200)
-    p.add_argument("--lr", type=float, default=0.05, help="Adam peak learning rate on log-gains (default 0.05)")
+    p.add_argument("--speed", type=positive_float, nargs="+", default=None,
+                   help="circle / figure-eight speed(s) [m/s], each > 0")
+    p.add_argument("--iterations", type=positive_int, default=200)
+    p.add_argument("--lr", type=positive_float, default=0.05,
+                   help="Adam peak learning rate (> 0) on log-gains (default 0.05)")
     p.add_argument("--certified", action="store_true", help="keep the Proposition 3 margin positive")
-    p.add_argument("--psi1", type=float, default=0.5, help="psi1 of Proposition 3 for --certified (default 0.5)")
+    p.add_argument("--psi1", type=open_unit, default=0.5,
+                   help="psi1 in (0, 1) of Proposition 3 for --certified (default 0.5)")
     p.add_argument("--per-axis", action="store_true", help="12 per-axis gains instead of 4 scalars")
     p.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
                    help="gradient mode (default auto: reverse for 12 gains over >= 64 rollouts, else forward; "
                         "the measured faster one)")
-    p.add_argument("--dt", type=float, default=2.5e-3)
-    p.add_argument("--t-final", type=float, default=None, help="override the task horizon [s]")
-    p.add_argument("--robust", type=float, default=0.0, help="draw m and J within +-this fraction (e.g. 0.2)")
-    p.add_argument("--hover-n", type=int, default=8, help="number of hover-recovery attitudes")
-    p.add_argument("--max-deg", type=float, default=175.0, help="largest hover initial attitude error [deg] (default 175)")
+    p.add_argument("--dt", type=positive_float, default=2.5e-3,
+                   help="step [s]; must divide the horizons (default 2.5e-3)")
+    p.add_argument("--t-final", type=positive_float, default=None,
+                   help="override the task horizon [s] (a whole number of steps --dt; not for section7)")
+    p.add_argument("--robust", type=fraction, default=0.0,
+                   help="draw m and J within +-this fraction in [0, 1) (e.g. 0.2)")
+    p.add_argument("--hover-n", type=positive_int, default=8, help="number of hover-recovery attitudes")
+    p.add_argument("--max-deg", type=float_range(0.0, 180.0, hi_open=False), default=175.0,
+                   help="largest hover initial attitude error in (0, 180] deg (default 175)")
     p.add_argument("--no-mass", action="store_true", help="start from kx = 16, kv = 5.6 (DiffTune) instead of 16 m, 5.6 m")
-    p.add_argument("--patience", type=int, default=10, help="early stopping: held-out evaluations without improvement")
+    p.add_argument("--patience", type=positive_int, default=10,
+                   help="early stopping: held-out evaluations without improvement")
     p.add_argument("--es", action="store_true", help="also run the ES baseline at the same rollout budget")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-figures", action="store_true")
     add_common(p, out_default="tune_out")
     p.set_defaults(func=run)
     return p
 
 
+def _check(args):
+    """Checks before any computation (argparse has checked each value on its own)."""
+    from geoquad_jax.cli import CLIError, check_steps, prepare_out
+
+    if args.t_final is not None and args.task in _FIXED_HORIZON:
+        raise CLIError(f"--t-final does not apply to --task {args.task} (its horizon is fixed: "
+                       f"{', '.join(f'{h:g} s' for h in _TASK_HORIZONS[args.task])})")
+    horizons = (args.t_final,) if args.t_final is not None else _TASK_HORIZONS.get(args.task, ())
+    for h in horizons:
+        if args.t_final is None:
+            try:
+                check_steps(args.dt, h)
+            except CLIError as err:
+                raise CLIError(f"--dt {args.dt:g} does not divide the {h:g} s horizon of --task {args.task}; "
+                               "choose another --dt or give --t-final") from err
+        else:
+            check_steps(args.dt, h)
+    prepare_out(args.out)
+
+
 def run(args):
+    _check(args)
+
     import jax.numpy as jnp
     import numpy as np
 
@@ -59,11 +106,6 @@ def run(args):
     from .optimize import TuneConfig, es_search, evaluate, prop3_hypotheses, resolve_grad_mode, tune
     from .scenarios import make_task
 
-    if args.iterations < 1:
-        raise SystemExit("geoquad tune: --iterations must be >= 1")
-    if not (args.dt > 0 and math.isfinite(args.dt)):
-        raise SystemExit(f"geoquad tune: --dt must be > 0, got {args.dt}")
-    os.makedirs(args.out, exist_ok=True)
     difftune = args.task == "difftune"
     weights = Weights.difftune() if difftune else Weights()
     mass_scaled = not (args.no_mass or difftune)
@@ -82,10 +124,7 @@ def run(args):
           f"{resolve_grad_mode(args.mode, theta0.shape[0], sum(g.size for g in train))}-mode gradients, {'certified' if args.certified else 'unconstrained'}, {dtype.__name__}")
     l0, rmse0 = evaluate(theta0, train, args.dt, weights)
     lv0, rmsev0 = evaluate(theta0, val, args.dt, weights)
-    try:
-        res = tune(theta0, train, val, cfg, weights)
-    except ValueError as err:
-        raise SystemExit(f"geoquad tune: {err}") from err
+    res = tune(theta0, train, val, cfg, weights)  # (a ValueError becomes one line in geoquad_jax.cli.main)
     l1, rmse1 = evaluate(res.theta, train, args.dt, weights)
     lv1, rmsev1 = evaluate(res.theta, val, args.dt, weights)
     out = {

@@ -4,7 +4,8 @@ The loss of one rollout is the time average over [0, T] (left Riemann sum on the
 
     (1/T) int ( w_x ||e_x||^2 + w_psi Psi + w_omega ||e_Omega||^2 + w_u ((f - m g)^2 + ||M||^2) ) dt,
 
-accumulated inside a ``lax.scan`` over ``gq.make_step`` (no stored trajectory).  A task's loss
+accumulated by a summary of the library's rollout (``gq.rollout``: the one time loop; no
+stored trajectory).  A task's loss
 is the weighted mean over its groups of the mean over each group's instances.
 
 Gains are parametrized by their logarithms (``theta``): 4 numbers (scalar gains) or 12
@@ -26,6 +27,7 @@ import jax
 import jax.numpy as jnp
 
 import geoquad_jax as gq
+from geoquad_jax._validate import validate_time
 
 __all__ = ["Weights", "theta_to_gains", "gains_to_theta", "make_task_loss", "task_data", "make_value_and_grad", "GAIN_NAMES"]
 
@@ -70,75 +72,50 @@ def gains_to_theta(k: gq.Gains, per_axis: bool = False, dtype=None):
     return jnp.concatenate(vals)
 
 
-def _steps(group, dt):
-    n_steps = int(round(group.t_final / dt))
-    if abs(n_steps * dt - group.t_final) > 1e-9 * max(1.0, group.t_final):
-        raise ValueError(f"t_final = {group.t_final} is not a whole number of steps dt = {dt}")
-    return n_steps
+def loss_summary(weights: Weights, n_steps: int):
+    """The loss integrand as a rollout :class:`geoquad_jax.Summary` (single vehicle):
+    ``finalize`` gives ``(loss, (mean ||e_x||^2, max |f|, max ||M||))``.  Each step's
+    integrand is capped at ``_CAP`` (a diverged rollout gives a large finite loss; the
+    rollout itself freezes a sample whose state turns non-finite)."""
 
+    def init(s0):
+        z = jnp.zeros((), s0.x.dtype)
+        return z, z, z, z
 
-def _step_loss(dt, weights: Weights, integrator):
-    """One step of one instance: ``(s, acc, accx, fmax, Mmax, n, theta, man, p) -> new carry``
-    (the closed-loop step of ``gq.make_step`` and the loss integrand accumulated)."""
-
-    def one(s, acc, accx, fmax, Mmax, n, theta, man, p):
-        dtype = theta.dtype
-        k = jax.tree_util.tree_map(lambda a: a.astype(dtype), theta_to_gains(theta))
-        step = gq.make_step(man, dt, integrator)
-        mg = p.m * p.g
-        s2, out, _, _ = step(s, n, p, k)
+    def update(c, info):
+        acc, accx, fmax, Mmax = c
+        out, p = info.out, info.params
         ex2 = jnp.sum(out.ex**2)
         val = (weights.x * ex2 + weights.psi * out.Psi + weights.omega * jnp.sum(out.eOmega**2)
-               + weights.effort * ((out.f - mg) ** 2 + jnp.sum(out.M**2)))
+               + weights.effort * ((out.f - p.m * p.g) ** 2 + jnp.sum(out.M**2)))
         val = jnp.where(jnp.isfinite(val), jnp.minimum(val, _CAP), _CAP)
         ex2 = jnp.where(jnp.isfinite(ex2), jnp.minimum(ex2, _CAP), _CAP)
         fmax = jnp.maximum(fmax, jax.lax.stop_gradient(jnp.abs(out.f)))
         Mmax = jnp.maximum(Mmax, jax.lax.stop_gradient(jnp.sqrt(jnp.sum(out.M**2))))
-        return s2, acc + val, accx + ex2, fmax, Mmax
+        return acc + val, accx + ex2, fmax, Mmax
 
-    return one
+    def finalize(c, fin, _):
+        acc, accx, fmax, Mmax = c
+        return acc / n_steps, (accx / n_steps, fmax, Mmax)
 
-
-def _scan_loss(one, n_steps, remat, theta, man, s0, p, z):
-    def body(carry, n):
-        return one(*carry, n, theta, man, p), None
-
-    if remat:
-        body = jax.checkpoint(body)
-    (_, acc, accx, fmax, Mmax), _ = jax.lax.scan(body, (s0, z, z, z, z), jnp.arange(n_steps, dtype=jnp.int32))
-    return acc / n_steps, (accx / n_steps, fmax, Mmax)
+    return gq.Summary(init=init, update=update, finalize=finalize)
 
 
-def _rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
-    """Single-instance loss(theta, maneuver_i, s0_i, p_i) -> (loss, (sum ||e_x||^2 / N, max |f|, max ||M||))."""
-    n_steps = _steps(group, dt)
-    one = _step_loss(dt, weights, integrator)
-
-    def loss(theta, man, s0, p):
-        dtype = theta.dtype
-        cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
-        return _scan_loss(one, n_steps, remat, theta, man, cast(s0), cast(p), jnp.zeros((), dtype))
-
-    return loss
-
-
-def _batched_rollout_loss(group, dt, weights: Weights, remat: bool, integrator="rk4"):
+def _group_loss(group, dt, weights: Weights, remat: bool, integrator, layout):
     """The group's losses at once, ``loss(theta, man, s0, p)`` with the instances on the
     LEADING axis (as :func:`task_data` gives them) -> per-instance ``(loss, (ex2, fmax,
-    Mmax))``: the same single-instance step batched struct-of-arrays
-    (``geoquad_jax._batch.soa_batch``, the transformation behind ``simulate_batch``)."""
-    from geoquad_jax._batch import soa_batch
-
-    n_steps = _steps(group, dt)
-    vone = soa_batch(_step_loss(dt, weights, integrator), (True,) * 5 + (False, False, True, True))
+    Mmax))``: the library's rollout, batched (``layout``: ``"soa"`` or ``"vmap"``)."""
+    n_steps = validate_time(dt, group.t_final)
+    summary = loss_summary(weights, n_steps)
+    batch = gq.Batch(layout=layout, maneuver=True, params=True)
 
     def loss(theta, man, s0, p):
         dtype = theta.dtype
         last = lambda t: jax.tree_util.tree_map(lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1), t)  # noqa: E731
         cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
-        man, s0, p = last(man), cast(last(s0)), cast(last(p))
-        B = s0.x.shape[-1]
-        return _scan_loss(vone, n_steps, remat, theta, man, s0, p, jnp.zeros((B,), dtype))
+        k = cast(theta_to_gains(theta))
+        return gq.rollout(last(man), cast(last(s0)), cast(last(p)), k, summary, dt=dt, n_steps=n_steps,
+                          integrator=integrator, remat=remat, batch=batch)
 
     return loss
 
@@ -161,14 +138,14 @@ def make_task_loss(groups, dt=2.5e-3, weights: Weights = Weights(), remat=False,
     ``"vmap"`` at 256 instances x 1000 steps on a CPU, value and gradients alike; equal to it to
     rounding, tests/test_tuning.py); ``"auto"`` (default) uses it for a group whose instances
     x parameters reach :data:`AUTO_SOA_MIN_WORK` and ``jax.vmap`` below that.  Jit ``f`` (or
-    its gradient) with ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` for that speed
+    its gradient) with ``compiler_options=geoquad_jax._parallel.COMPILER_OPTIONS`` for that speed
     on a CPU."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
 
     def one_group(g):
-        soa = _batched_rollout_loss(g, dt, weights, remat, integrator)
-        vm = jax.vmap(_rollout_loss(g, dt, weights, remat, integrator), in_axes=(None, 0, 0, 0))
+        soa = _group_loss(g, dt, weights, remat, integrator, "soa")
+        vm = _group_loss(g, dt, weights, remat, integrator, "vmap")
 
         def fn(theta, man, s0, p):  # the choice is static: theta's shape is known at trace time
             use_soa = layout == "soa" or (layout == "auto" and g.size * theta.shape[0] >= AUTO_SOA_MIN_WORK)

@@ -30,7 +30,7 @@ import optax
 
 import geoquad_jax as gq
 from geoquad_jax import certificates as cert
-from geoquad_jax._batch import COMPILER_OPTIONS
+from geoquad_jax._parallel import COMPILER_OPTIONS
 
 from .loss import Weights, make_task_loss, make_value_and_grad, task_data, theta_to_gains
 from .scenarios import task_B

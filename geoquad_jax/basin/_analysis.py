@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from ._certify import REGIONS, certified_regions
+from ..certificates import REGIONS, certified_regions
 from ._study import CLASS_NAMES, CONVERGED, DIVERGED, NONFINITE, NOT_CONVERGED
 
 __all__ = ["wilson_interval", "weighted_fraction", "summarize", "summary_table", "binned_fraction"]

@@ -3,10 +3,17 @@
 Work is cut into chunks of ``chunk_size`` consecutive global sample indices, all run
 through one compiled function (the last chunk is padded with the following indices and
 trimmed).  Each finished chunk is written atomically (a temporary file in the output
-folder, then ``os.replace``) as ``chunk_XXXXXX.npz`` (deterministic bytes: fixed zip
-timestamps), and the JSON manifest, rewritten atomically after every chunk, lists the
-finished chunks with their SHA-256.  ``resume=True`` skips chunks whose file is present
-and intact, and refuses a folder whose stored config or chunk size differs.
+folder, fsync, then ``os.replace``; permissions from the process umask) as
+``chunk_XXXXXX.npz`` (deterministic bytes: fixed zip timestamps), and the JSON manifest,
+rewritten atomically after every chunk, lists the finished chunks with their SHA-256
+(file handling: :mod:`geoquad_jax.basin._store`).
+
+Everything read back is verified: a chunk counts only if its SHA-256 is the recorded one
+and it holds exactly its indices ``[c*chunk_size, min(n, (c+1)*chunk_size))`` in order.
+:func:`load_study` raises on a bad chunk (or, with ``allow_partial``, warns and treats it
+as missing); ``resume=True`` recomputes bad chunks (with one warning), keeps every intact
+chunk whichever process (layout) wrote it, and refuses a folder whose stored config or
+chunk size differs.
 
 Devices: with ``jax.local_device_count() > 1`` each chunk's batch axis is split evenly
 over the local devices, one single-device executable per device, dispatched
@@ -22,28 +29,30 @@ vector loop); blocks are padded with the following sample indices.
 Processes: under ``jax.distributed.initialize(...)`` (or with explicit
 ``process_index``/``process_count``) process ``r`` of ``P`` takes the chunks ``i`` with
 ``i % P == r`` and writes them, plus its own manifest ``manifest.pRofP.json``, into the
-shared folder; :func:`load_study` merges every manifest it finds.
+shared folder; :func:`load_study` merges every manifest it finds.  A resume with any
+process count reads every manifest in the folder and keeps each intact chunk in its share;
+a ONE-process resume then folds the folder into ``manifest.json`` (covering every intact
+chunk) and removes the other manifests, once ``manifest.json`` is written.  With several
+processes each writes its own ``manifest.pRofP.json`` and the older ones stay (the same
+chunk may then be listed twice; :func:`load_study` takes the entry the file verifies
+against).
 """
 
 from __future__ import annotations
 
 import glob
-import hashlib
-import io
 import json
 import math
 import os
-import tempfile
 import time
 import warnings
-import zipfile
 from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _study
+from . import _store, _study
 from ._sampling import PAD_MULTIPLE
 from ._study import BasinConfig, classify
 
@@ -51,50 +60,16 @@ __all__ = ["StudyResult", "run_study", "load_study", "compile_chunk", "sample_tr
 
 DEFAULT_CHUNK = 4096
 DEFAULT_MICRO = 4096  # samples per time scan on one device (larger blocks ran faster up to the share; benchmarks/NOTES.md 6c)
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = _store.MANIFEST_VERSION
 
 # ------------------------------------------------------------------------------------------
-# deterministic, atomic files
+# files: see ._store (the old private names stay importable from here)
 
-
-def _npz_bytes(arrays: dict) -> bytes:
-    """An .npz (uncompressed zip of .npy) with fixed timestamps: same arrays -> same bytes."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for name in sorted(arrays):
-            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            a = io.BytesIO()
-            np.lib.format.write_array(a, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            zf.writestr(info, a.getvalue())
-    return buf.getvalue()
-
-
-def _atomic_write(path: str, data: bytes):
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _chunk_name(i: int) -> str:
-    return f"chunk_{i:06d}.npz"
-
-
-def _manifest_name(pi: int, pc: int) -> str:
-    return "manifest.json" if pc == 1 else f"manifest.p{pi}of{pc}.json"
+_npz_bytes = _store.npz_bytes
+_atomic_write = _store.atomic_write
+_sha256 = _store.sha256
+_chunk_name = _store.chunk_name
+_manifest_name = _store.manifest_name
 
 
 def _versions() -> dict:
@@ -108,88 +83,42 @@ def _versions() -> dict:
 # ------------------------------------------------------------------------------------------
 # the compiled chunk function
 
-_COMPILED: dict = {}
-
-
 def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batch: int | None = None):
-    """The compiled ``f(indices int32[padded]) -> dict of arrays`` for one chunk, cached.
+    """``(run, padded)``: ``run(indices) -> dict`` of per-sample numpy arrays (sample axis first)
+    for one chunk of ``chunk_size`` global sample indices, compiled (and cached) up front.
 
-    The chunk is split evenly over ``devices`` (default: all local devices); on each
-    device it runs as a ``lax.map`` over blocks of ``micro_batch`` samples (default
-    :data:`DEFAULT_MICRO`, at most the device's share), each block ONE ``lax.scan`` over
-    time of the struct-of-arrays batched step (:func:`geoquad_jax.basin.make_chunk_fn`,
-    the batch as the last axis; ``simulate_batch``'s layout), padded with the following
-    sample indices.  Falls back to ``jax.vmap`` (with a warning) if the struct-of-arrays
-    transformation meets an unsupported primitive.  Returns ``(f, padded_size)``.
+    The chunk goes through ``geoquad_jax._parallel.run_batched`` (the library's one chunking
+    and multi-device policy): split evenly over ``devices`` (default: all local devices), on
+    each device a ``lax.map`` over blocks of ``micro_batch`` samples (default: at most 4096 on
+    a CPU, the whole per-device share elsewhere), each block the study's rollout batched
+    struct-of-arrays (:func:`geoquad_jax.basin.make_chunk_fn`).  ``padded`` = ``chunk_size``
+    (padding is the runner's business).
     """
-    devices = list(jax.local_devices() if devices is None else devices)
-    nd = len(devices)
-    share = -(-chunk_size // nd)
+    from .._parallel import resolve_devices, run_batched
+
+    devs = resolve_devices(devices)
+    share = -(-chunk_size // len(devs))
     if micro_batch is None:  # cache-sized blocks on a CPU; the whole per-device share elsewhere (GPU)
-        micro_batch = min(DEFAULT_MICRO, share) if devices[0].platform == "cpu" else share
+        micro_batch = min(DEFAULT_MICRO, share) if devs[0].platform == "cpu" else share
     if isinstance(micro_batch, bool) or not isinstance(micro_batch, (int, np.integer)) or micro_batch <= 0:
         raise ValueError(f"micro_batch must be a positive integer or None, got {micro_batch!r}")
-    # whole vector loops: XLA:CPU's scalar remainder loop may round differently
-    micro = int(-(-int(micro_batch) // PAD_MULTIPLE) * PAD_MULTIPLE)
-    per_dev = int(math.ceil(chunk_size / nd / micro) * micro)
-    padded = per_dev * nd
-    cfg_key = {k: v for k, v in config.to_dict().items() if k != "n_samples"}  # the program does not depend on N
-    key = (json.dumps(cfg_key, sort_keys=True), id(config.command) if config._user_command else None, padded, micro,
-           tuple(d.id for d in devices))
-    if key in _COMPILED:
-        return _COMPILED[key]
     if config.dtype == "float64" and not jax.config.jax_enable_x64:
         raise ValueError("dtype='float64' needs jax_enable_x64 (jax.config.update('jax_enable_x64', True), or --x64)")
-    from .._batch import COMPILER_OPTIONS, Unsupported
-
     p, k = _study.cast_params(config)
-
-    def make_batched(layout):
-        fn = _study.make_chunk_fn(config, layout=layout)
-
-        def batched(idx, p, k):
-            if per_dev == micro:
-                return fn(idx, p, k)
-            blocks = idx.reshape(per_dev // micro, micro)
-            out = jax.lax.map(lambda b: fn(b, p, k), blocks)
-            return jax.tree_util.tree_map(lambda a: a.reshape((per_dev,) + a.shape[2:]), out)
-
-        return batched
-
-    # One single-device executable per device, dispatched asynchronously (the devices run
-    # concurrently): the same program as on one device, so bitwise the same results.
-    # (A shard_map/SPMD program over a multi-device mesh rounds differently on XLA:CPU.)
-    from concurrent.futures import ThreadPoolExecutor
-
-    def build(dev, batched):
-        sh = jax.sharding.SingleDeviceSharding(dev)
-        pk = jax.device_put((p, k), sh)
-        spec = jax.ShapeDtypeStruct((per_dev,), jnp.int32, sharding=sh)
-        return sh, pk, jax.jit(batched, compiler_options=COMPILER_OPTIONS).lower(spec, *pk).compile()
-
-    def build_all(layout):
-        batched = make_batched(layout)
-        if nd == 1:
-            return [build(devices[0], batched)]
-        with ThreadPoolExecutor(max_workers=nd) as ex:
-            return list(ex.map(lambda d: build(d, batched), devices))
-
-    try:
-        parts = build_all("soa")
-    except Unsupported as err:
-        warnings.warn(f"basin: struct-of-arrays layout unavailable ({err}); using jax.vmap", stacklevel=2)
-        parts = build_all("vmap")
+    fn = _study.make_chunk_fn(config)
+    cfg_key = {k_: v for k_, v in config.to_dict().items() if k_ != "n_samples"}  # the program does not depend on N
+    # the command's tree structure holds its callables (kept alive with the cache entry: no stale program)
+    key = ("basin", json.dumps(cfg_key, sort_keys=True), jax.tree_util.tree_structure(config.command))
+    kw = dict(chunk=int(micro_batch), devices=devs)
 
     def run(indices):
-        a = np.asarray(indices, np.int32)
-        outs = [c(jax.device_put(a[i * per_dev : (i + 1) * per_dev], sh), *pk) for i, (sh, pk, c) in enumerate(parts)]
-        outs = jax.device_get(outs)
-        if nd == 1:
-            return outs[0]
-        return {name: np.concatenate([o[name] for o in outs]) for name in outs[0]}
+        a = jnp.asarray(np.asarray(indices, np.int64).astype(np.int32))
+        out = jax.device_get(run_batched(fn, key, (a,), (p, k), **kw))
+        return {name: np.moveaxis(np.asarray(v), -1, 0) for name, v in out.items()}
 
-    _COMPILED[key] = (run, padded)
-    return run, padded
+    # compile now (run_study times it as compile_s)
+    run_batched(fn, key, (jnp.zeros(chunk_size, jnp.int32),), (p, k), compile_only=True, **kw)
+    return run, chunk_size
 
 
 def _run_chunk(config, run, padded, c, chunk_size):
@@ -234,7 +163,7 @@ class StudyResult:
         return summary_table(self, **kw)
 
     def regions(self, psi1=None) -> dict:
-        from ._certify import certified_regions
+        from ..certificates import certified_regions
 
         return certified_regions(
             self.config.mode, self.data["psi0"], self.data["eomega0"], self.config.lam_max, self.config.kR,
@@ -249,16 +178,11 @@ def _concat(parts: list) -> dict:
 
 
 def _read_manifests(out: str) -> list:
-    ms = []
-    for path in sorted(glob.glob(os.path.join(out, "manifest*.json"))):
-        with open(path) as f:
-            ms.append(json.load(f))
-    return ms
+    """Every manifest in ``out`` (validated: a corrupt one is a ValueError naming it)."""
+    return [m for _, m in _store.read_manifests(out)]
 
 
-def _config_diff(a: dict, b: dict) -> list:
-    keys = sorted(set(a) | set(b))
-    return [k for k in keys if a.get(k) != b.get(k)]
+_config_diff = _store.config_diff
 
 
 def run_study(
@@ -280,9 +204,14 @@ def run_study(
     Args:
       config: a :class:`BasinConfig`.
       out: output folder (created); None keeps everything in memory (no files).
-      resume: skip chunks already written (intact) in ``out``; refuse if the folder's config
-        or chunk size differs.  Without ``resume`` (or ``overwrite``) a folder that already
-        holds a study is refused.
+      resume: keep the chunks already written intact in ``out`` and compute the rest.
+        Every manifest in the folder counts, whichever process layout wrote it; a chunk is
+        intact if its SHA-256 is the recorded one and it holds exactly its index range.
+        Chunks that fail the check are recomputed (one warning lists them).  A folder whose
+        config or chunk size differs is refused.  A one-process resume leaves a single
+        ``manifest.json`` covering every intact chunk (other manifests are folded into it
+        and removed).  Without ``resume`` (or ``overwrite``) a folder that already holds a
+        study is refused.
       overwrite: delete an existing study in ``out`` first.
       chunk_size: samples per compiled call (results do not depend on it).
       progress: show a tqdm bar (samples, rate, ETA).
@@ -294,7 +223,9 @@ def run_study(
         min(4096, the per-device share) on CPU, the whole per-device share elsewhere).
 
     Returns a :class:`StudyResult` of the samples this process has (all of them with one
-    process; use :func:`load_study` to gather a multi-process study).
+    process; use :func:`load_study` to gather a multi-process study).  Its ``timing`` has
+    ``chunks`` (computed now), ``chunks_intact`` (kept from the folder) and ``chunks_bad``
+    (found bad on resume, hence recomputed or still to do).
     """
     if not isinstance(config, BasinConfig):
         raise TypeError(f"config must be a BasinConfig, got {type(config).__name__}")
@@ -309,7 +240,7 @@ def run_study(
     mine = [c for c in range(n_chunks) if c % pc == pi]
     cfg_dict = config.to_dict()
     manifest = {
-        "format": "geoquad_jax.basin",
+        "format": _store.FORMAT,
         "manifest_version": MANIFEST_VERSION,
         "config": cfg_dict,
         "seed": config.seed,
@@ -321,7 +252,10 @@ def run_study(
         "versions": _versions(),
         "chunks": {},
     }
-    done: dict = {}
+    timing = {"compile_s": 0.0, "run_s": 0.0, "write_s": 0.0, "chunks": 0, "samples": 0,
+              "chunks_intact": 0, "chunks_bad": 0}
+    done: dict = {}  # chunk -> manifest entry, verified intact
+    parts: dict = {}  # chunk -> data
     mpath = None
     if out is not None:
         os.makedirs(out, exist_ok=True)
@@ -335,7 +269,7 @@ def run_study(
             for path in victims:
                 if os.path.exists(path):
                     os.unlink(path)
-        existing = _read_manifests(out)
+        existing = _store.read_manifests(out)  # [(path, manifest)]; a corrupt one raises, naming it
         # with several processes the others' manifests appear concurrently: only this
         # process's own earlier manifest means "already holds a study"
         blocking = bool(existing) if pc == 1 else os.path.exists(mpath)
@@ -344,36 +278,48 @@ def run_study(
                 f"{out!r} already holds a basin study; pass resume=True (--resume) to continue it, "
                 "overwrite=True to replace it, or choose another folder"
             )
-        for m in existing:
-            diff = _config_diff(m.get("config", {}), cfg_dict)
+        for path, m in existing:
+            diff = _config_diff(m["config"], cfg_dict)
             if diff:
                 raise ValueError(
-                    f"{out!r} holds a study with a different config (differs in: {', '.join(diff)}); "
-                    "refusing to resume. Use another folder or overwrite=True."
+                    f"{out!r} holds a study with a different config (differs in: {', '.join(diff)}; "
+                    f"{os.path.basename(path)}); refusing to resume. Use another folder or overwrite=True."
                 )
-            if m.get("chunk_size") != chunk_size:
+            if m["chunk_size"] != chunk_size:
                 raise ValueError(
-                    f"{out!r} was run with chunk_size={m.get('chunk_size')}, not {chunk_size}; resume with the same "
-                    "chunk size (results do not depend on it, but chunk files do)"
+                    f"{out!r} was run with chunk_size={m['chunk_size']} ({os.path.basename(path)}), not {chunk_size}; "
+                    "resume with the same chunk size (results do not depend on it, but chunk files do)"
                 )
             if m.get("versions", {}).get("jax") != manifest["versions"]["jax"]:
                 warnings.warn(f"resuming a study written with jax {m.get('versions', {}).get('jax')} under jax {jax.__version__}")
-        own = [m for m in existing if m.get("process_index", 0) == pi and m.get("process_count", 1) == pc]
-        for m in own:
-            for c_str, meta in m.get("chunks", {}).items():
-                path = os.path.join(out, meta["file"])
-                if os.path.exists(path):
-                    with open(path, "rb") as f:
-                        if _sha256(f.read()) == meta["sha256"]:
-                            done[int(c_str)] = meta
+        # debris of writers killed mid-write (only this process's files, only our temp-file names)
+        _store.remove_stale_temps(out, pi, pc, n_chunks)
+        if resume and existing:
+            entries = _store.chunk_entries(existing)
+            good, bad = _store.verify_chunks(out, entries, [c for c in mine if c in entries], chunk_size,
+                                             config.n_samples)
+            if bad:
+                warnings.warn(
+                    f"resume: {len(bad)} chunk file(s) in {out!r} failed verification and will be recomputed: "
+                    f"{_store.describe_bad(out, bad)}", stacklevel=2,
+                )
+            done = {c: e for c, (e, _) in good.items()}
+            parts = {c: d for c, (_, d) in good.items()}
+            timing["chunks_intact"], timing["chunks_bad"] = len(good), len(bad)
         manifest["chunks"] = {str(c): done[c] for c in sorted(done)}
-        _atomic_write(mpath, json.dumps(manifest, indent=1, sort_keys=True).encode())
+        _atomic_write(mpath, _store.manifest_bytes(manifest))
+        if pc == 1:
+            # fold the folder into manifest.json (written above, with every intact chunk)
+            for path, _ in existing:
+                if os.path.abspath(path) != os.path.abspath(mpath):
+                    try:
+                        os.unlink(path)
+                    except FileNotFoundError:
+                        pass
 
     todo = [c for c in mine if c not in done]
     if max_chunks is not None:
         todo = todo[: int(max_chunks)]
-    timing = {"compile_s": 0.0, "run_s": 0.0, "write_s": 0.0, "chunks": 0, "samples": 0}
-    parts: dict = {}
     if todo:
         t0 = time.perf_counter()
         run, padded = compile_chunk(config, chunk_size, devices, micro_batch)
@@ -395,9 +341,10 @@ def run_study(
                 if out is not None:
                     data = _npz_bytes(res)
                     _atomic_write(os.path.join(out, _chunk_name(c)), data)
-                    manifest["chunks"][str(c)] = {"file": _chunk_name(c), "sha256": _sha256(data), "n": len(res["index"])}
+                    entry = {"file": _chunk_name(c), "n": len(res["index"]), "sha256": _sha256(data)}
+                    manifest["chunks"][str(c)] = entry
                     manifest["chunks"] = {k: manifest["chunks"][k] for k in sorted(manifest["chunks"], key=int)}
-                    _atomic_write(mpath, json.dumps(manifest, indent=1, sort_keys=True).encode())
+                    _atomic_write(mpath, _store.manifest_bytes(manifest))
                 parts[c] = res
                 timing["write_s"] += time.perf_counter() - t2
                 timing["chunks"] += 1
@@ -407,45 +354,51 @@ def run_study(
         finally:
             if bar is not None:
                 bar.close()
-    # gather this process's chunks (computed now or read back)
-    for c in mine:
-        if c not in parts and c in done:
-            parts[c] = _load_chunk(os.path.join(out, done[c]["file"]))
     ordered = [parts[c] for c in sorted(parts)]
     return StudyResult(config=config, data=_concat(ordered), manifest=manifest, timing=timing)
 
 
 def _load_chunk(path: str) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """One chunk file's arrays, unverified (see ``_store.verify_chunk``)."""
+    with open(path, "rb") as f:
+        return _store.parse_npz(f.read())
 
 
 def load_study(out: str, command=None, allow_partial: bool = False) -> StudyResult:
     """Read a study folder (every manifest in it: one per process) back into a StudyResult.
 
+    Every chunk is verified: its SHA-256 must be the one a manifest records and it must hold
+    exactly its global indices ``[c*chunk_size, min(n, (c+1)*chunk_size))``, once each, in
+    order.  A bad chunk (missing, unreadable, hash mismatch, wrong indices) is a
+    ``ValueError`` naming the file and the problem; a study with missing chunks raises too.
+    With ``allow_partial`` bad chunks are reported (``warnings.warn``) and treated as
+    missing, and the intact ones are returned.  A corrupt or malformed manifest is a
+    ``ValueError`` naming it.
+
     ``command``: the study's command if it was not the default (callables are not stored).
-    A study with missing chunks raises unless ``allow_partial``.
     """
-    ms = _read_manifests(out)
+    ms = _store.read_manifests(out)
     if not ms:
-        raise ValueError(f"no basin study manifest (manifest*.json) in {out!r}")
-    cfg_dict = ms[0]["config"]
-    for m in ms[1:]:
-        if _config_diff(m["config"], cfg_dict):
-            raise ValueError(f"the manifests in {out!r} disagree on the config")
-    chunks = {}
-    for m in ms:
-        for c, meta in m.get("chunks", {}).items():
-            chunks[int(c)] = meta
-    n_chunks = ms[0]["n_chunks"]
-    missing = [c for c in range(n_chunks) if c not in chunks]
+        raise ValueError(f"no basin study manifest (manifest.json or manifest.pRofP.json) in {out!r}")
+    _store.check_agree(ms, out)
+    m0 = ms[0][1]
+    n_samples, chunk_size, n_chunks = m0["n_samples"], m0["chunk_size"], m0["n_chunks"]
+    entries = _store.chunk_entries(ms)
+    good, bad = _store.verify_chunks(out, entries, entries, chunk_size, n_samples)
+    if bad:
+        msg = _store.describe_bad(out, bad)
+        if not allow_partial:
+            raise ValueError(f"study in {out!r} has {len(bad)} bad chunk file(s): {msg}. Resume it "
+                             "(run_study(..., resume=True), --resume) to recompute them, or pass allow_partial=True")
+        warnings.warn(f"load_study: {len(bad)} bad chunk file(s) in {out!r}, treated as missing: {msg}", stacklevel=2)
+    missing = [c for c in range(n_chunks) if c not in good]
     if missing and not allow_partial:
         raise ValueError(f"study in {out!r} is incomplete: {len(missing)} of {n_chunks} chunks missing "
                          f"(e.g. {missing[:5]}); resume it or pass allow_partial=True")
-    parts = [_load_chunk(os.path.join(out, chunks[c]["file"])) for c in sorted(chunks)]
-    config = BasinConfig.from_dict(cfg_dict, command=command)
-    manifest = dict(ms[0])
-    manifest["chunks"] = {str(c): chunks[c] for c in sorted(chunks)}
+    parts = [good[c][1] for c in sorted(good)]
+    config = BasinConfig.from_dict(m0["config"], command=command)
+    manifest = dict(m0)
+    manifest["chunks"] = {str(c): good[c][0] for c in sorted(good)}
     return StudyResult(config=config, data=_concat(parts), manifest=manifest)
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from .._commands import MODE_NAMES, AttitudeCommand, Constant, VelocityCommand
 from .._maneuver import Maneuver, as_maneuver
-from .._simulate import make_step
+from .._step import make_step
 from .._types import Gains, QuadParams, _pytree
 from .._validate import validate_gains, validate_params, validate_time
 from . import _sampling
@@ -56,6 +56,7 @@ __all__ = [
     "default_command",
     "make_sample_fn",
     "make_chunk_fn",
+    "basin_summary",
 ]
 
 MODES = ("attitude", "position", "velocity")
@@ -99,10 +100,13 @@ def describe_command(m) -> list:
         for name in ("xd", "vd", "Rd", "b1d", "x3d"):
             if hasattr(c, name) and getattr(c, name) is not None:
                 d[name] = _fn_label(getattr(c, name))
-        if hasattr(c, "thrust"):
-            d["thrust"] = dataclasses.asdict(c.thrust)
-        if getattr(c, "heading_tol", None) is not None:
-            d["heading_tol"] = c.heading_tol
+        ctrl = seg.controller
+        if hasattr(ctrl, "thrust"):
+            d["thrust"] = {k: v for k, v in dataclasses.asdict(ctrl.thrust).items() if v is not None}
+        if getattr(ctrl, "heading_tol", None) is not None:
+            d["heading_tol"] = ctrl.heading_tol
+        if getattr(ctrl, "feedforward", "exact") != "exact":
+            d["feedforward"] = ctrl.feedforward
         if getattr(c, "params", None) is not None:
             d["params"] = jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), c.params)
         out.append(d)
@@ -115,7 +119,10 @@ def default_command(mode: str) -> Maneuver:
     from .._maneuver import Segment
 
     if mode == "attitude":
-        return _DefaultCommand([Segment(0.0, AttitudeCommand(Rd=np.eye(3), thrust="hover"))], name="attitude R_d = I")
+        from ..controllers import AttitudeControl
+
+        return _DefaultCommand([Segment(0.0, AttitudeCommand(Rd=np.eye(3)), AttitudeControl(thrust="hover"))],
+                               name="attitude R_d = I")
     if mode == "position":
         from ..maneuvers import hover
 
@@ -265,7 +272,7 @@ class BasinConfig:
             return True, True
         if self.mode == "velocity":
             return False, True
-        alt = any(c.thrust.needs_altitude for c in self.command.commands)
+        alt = any(getattr(c, "thrust", None) is not None and c.thrust.needs_altitude for c in self.command.controllers)
         return alt, alt
 
     def sampling_kwargs(self) -> dict:
@@ -448,14 +455,6 @@ def classify(summary: dict | Summary, n_final: int, dt: float | None = None):
 
 
 # --------------------------------------------------------------------------------------
-def _finite_tree(tree):
-    leaves = jax.tree_util.tree_leaves(tree)
-    ok = jnp.asarray(True)
-    for a in leaves:
-        ok = ok & jnp.all(jnp.isfinite(a))
-    return ok
-
-
 def _errors(out, s, finite) -> StepErrors:
     nrm = lambda a: jnp.sqrt(jnp.sum(a * a))  # noqa: E731
     return StepErrors(
@@ -469,48 +468,41 @@ def _errors(out, s, finite) -> StepErrors:
     )
 
 
-def _pieces(config: BasinConfig):
-    """The single-sample parts of a study rollout, shared by :func:`make_sample_fn` and
-    :func:`make_chunk_fn`: ``init(index, p, k) -> (ic, out0)``, ``body(s, summ, n, p, k) ->
-    (s, summ)`` (one step of ``make_step`` with the summary update and the freeze) and
-    ``final(s, summ, p, k) -> (summ, errors at t_final)``."""
+def basin_summary(config: BasinConfig):
+    """The study's per-sample summary as a rollout :class:`~geoquad_jax.Summary`: the
+    update of :func:`summary_update` at every sample, ``stop`` on divergence (the frozen
+    sample keeps its last state), and the final sample folded in by ``finalize``, which
+    returns ``(summary, errors at t_final)``."""
+    from .._rollout import Summary as RolloutSummary
+
+    tol, div = _tol(config)
+    tracks = config.tracks
+
+    def update(summ, info):
+        return summary_update(summ, _errors(info.out, info.state, info.finite), info.n, tol, div, tracks)
+
+    def finalize(summ, fin, _):
+        eN = _errors(fin.out, fin.state, fin.finite)
+        return summary_update(summ, eN, fin.n, tol, div, tracks), eN
+
+    return RolloutSummary(init=lambda s0: summary_init(s0.x.dtype), update=update, finalize=finalize,
+                          stop=lambda summ: summ.frozen)
+
+
+def _initial(config: BasinConfig):
+    """``init(index, p, k) -> (initial condition, ControlOutput at t = 0)`` of one sample."""
     cfg = config
-    dtype = cfg.jnp_dtype
     man = cfg.command
-    step = make_step(man, cfg.dt, cfg.integrator, cfg.motor_limit)
-    n_steps = cfg.n_steps
-    tol, div = _tol(cfg)
-    tracks = cfg.tracks
     skw = cfg.sampling_kwargs()
     seed = cfg.seed
+    step = make_step(man, cfg.dt, cfg.integrator, cfg.motor_limit)
 
     def init(index, p, k):
-        key = jax.random.key(seed)
-        ic = _sampling.sample_one(key, index, **skw)
-        t0 = jnp.zeros((), dtype)
-        out0 = man.control(ic.state, t0, man.segment_index(jnp.asarray(0, jnp.int32), cfg.dt), p, k)
+        ic = _sampling.sample_one(jax.random.key(seed), index, **skw)
+        out0, _, _ = step.sample(ic.state, jnp.asarray(0, jnp.int32), p, k)
         return ic, out0
 
-    def body(s, summ, n, p, k):
-        s_next, out, _, _ = step(s, n, p, k)
-        # A non-finite f or M makes s_next non-finite in the same step (they drive eqs. 2-5),
-        # and summary_update checks Psi, |e_Omega|, |e_x|, |e_v| itself; so s_next is the only
-        # extra check.  (Checking out's leaves too cost ~20 % of the study's run time: each
-        # check adds a use, so the struct-of-arrays pass materializes the value.)
-        finite = _finite_tree(s_next)
-        summ = summary_update(summ, _errors(out, s, finite), n, tol, div, tracks)
-        frz = summ.frozen
-        s = jax.tree_util.tree_map(lambda a, b: jnp.where(frz, a, b), s, s_next)
-        return s, summ
-
-    def final(sN, summ, p, k):
-        nN = jnp.asarray(n_steps, jnp.int32)
-        tN = jnp.asarray(n_steps, dtype) * jnp.asarray(cfg.dt, dtype)
-        outN = man.control(sN, tN, man.segment_index(nN - 1, cfg.dt), p, k)
-        eN = _errors(outN, sN, _finite_tree((outN.f, outN.M, outN.Psi, outN.eOmega, outN.ex, outN.ev)))
-        return summary_update(summ, eN, nN, tol, div, tracks), eN
-
-    return init, body, final
+    return init
 
 
 def _results(ic, out0, summ, eN, nrm) -> dict:
@@ -545,71 +537,49 @@ def _results(ic, out0, summ, eN, nrm) -> dict:
     )
 
 
-def make_sample_fn(config: BasinConfig):
-    """``fn(index, params, gains) -> dict`` of per-sample results (single sample; vmap it).
+def _rollout_kw(cfg: BasinConfig) -> dict:
+    return dict(dt=cfg.dt, n_steps=cfg.n_steps, integrator=cfg.integrator, motor_limit=cfg.motor_limit)
 
-    Samples the initial condition of global ``index`` and scans ``make_step`` over
-    ``n_steps`` with the summary carry.  (The study itself runs :func:`make_chunk_fn`,
-    the same equations batched struct-of-arrays.)
+
+def make_sample_fn(config: BasinConfig):
+    """``fn(index, params, gains) -> dict`` of per-sample results (one sample).
+
+    Samples the initial condition of global ``index`` and runs the rollout with the study's
+    summary (:func:`basin_summary`).  The study itself runs :func:`make_chunk_fn`, the same
+    rollout batched.
     """
-    init, body, final = _pieces(config)
-    dtype = config.jnp_dtype
-    n_steps = config.n_steps
+    from .._rollout import rollout
+
+    init = _initial(config)
+    summary = basin_summary(config)
 
     def fn(index, p, k):
         ic, out0 = init(index, p, k)
-
-        def scan_body(carry, n):
-            return body(*carry, n, p, k), None
-
-        (sN, summ), _ = jax.lax.scan(scan_body, (ic.state, summary_init(dtype)), jnp.arange(n_steps, dtype=jnp.int32))
-        summ, eN = final(sN, summ, p, k)
+        summ, eN = rollout(config.command, ic.state, p, k, summary, **_rollout_kw(config))
         return _results(ic, out0, summ, eN, lambda a: jnp.sqrt(jnp.sum(a * a)))
 
     return fn
 
 
 def make_chunk_fn(config: BasinConfig, layout: str = "soa", min_fanout: int | None = None):
-    """``fn(indices int32[B], params, gains) -> dict`` of per-sample results (leading axis =
-    sample): the study's rollout for a batch, the same equations as :func:`make_sample_fn`.
+    """``fn(indices int32[B], params, gains) -> dict`` of per-sample results with the sample
+    axis LAST: the study's rollout for a batch (:func:`make_sample_fn` batched).
 
-    The initial conditions are sampled per index (``jax.vmap``), then ONE ``lax.scan`` over
-    the time steps carries the batch with the batch as the LAST axis of every leaf; its body
-    is the single-sample step + summary update + freeze of ``make_step`` batched by
-    ``geoquad_jax._batch.soa_batch`` (``layout="soa"``: struct-of-arrays, each component a
-    flat ``(B,)`` array; ``"vmap"``: plain ``jax.vmap(in_axes=-1, out_axes=-1)``).  Jit the
-    caller with ``compiler_options=geoquad_jax._batch.COMPILER_OPTIONS`` (without them
-    XLA:CPU deletes the materialization barriers and uses its slow fusion emitters).
-    Raises ``geoquad_jax._batch.Unsupported`` at trace time if ``"soa"`` meets a primitive
-    it cannot batch.
+    The initial conditions are sampled per index (``jax.vmap``), then the rollout runs
+    batched (``layout="soa"``: struct-of-arrays; ``"vmap"``: plain ``jax.vmap``), the batch
+    as the last axis of every leaf.
     """
-    from .._batch import soa_batch
+    from .._rollout import Batch, rollout
 
-    if layout not in ("soa", "vmap"):
-        raise ValueError(f"layout must be 'soa' or 'vmap', got {layout!r}")
-    init, body, final = _pieces(config)
-    dtype = config.jnp_dtype
-    n_steps = config.n_steps
-    vinit = jax.vmap(init, in_axes=(0, None, None), out_axes=-1)
-    vfinal = jax.vmap(final, in_axes=(-1, -1, None, None), out_axes=-1)
-    if layout == "soa":
-        vbody = soa_batch(body, (True, True, False, False, False), min_fanout=min_fanout)
-    else:
-        vbody = jax.vmap(body, in_axes=(-1, -1, None, None, None), out_axes=-1)
+    init = jax.vmap(_initial(config), in_axes=(-1, None, None), out_axes=-1)
+    summary = basin_summary(config)
+    batch = Batch(layout=layout, min_fanout=2 if min_fanout is None else min_fanout)
 
     def fn(indices, p, k):
-        B = indices.shape[0]
-        ic, out0 = vinit(indices, p, k)
-        summ0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,)), summary_init(dtype))
-
-        def scan_body(carry, n):
-            return vbody(*carry, n, p, k), None
-
-        (sN, summ), _ = jax.lax.scan(scan_body, (ic.state, summ0), jnp.arange(n_steps, dtype=jnp.int32))
-        summ, eN = vfinal(sN, summ, p, k)
+        ic, out0 = init(indices, p, k)
+        summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
-        res = _results(ic, out0, summ, eN, nrm)
-        return {name: jnp.moveaxis(a, -1, 0) if jnp.ndim(a) > 1 else a for name, a in res.items()}
+        return _results(ic, out0, summ, eN, nrm)
 
     return fn
 

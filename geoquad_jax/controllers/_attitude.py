@@ -6,17 +6,22 @@ computed attitude R_c in place of R_d.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _so3
 from .._types import FLAG_ATTITUDE_THRUST_GUARD, AttitudeRef, ControlOutput, Gains, QuadParams, State
 from ._common import finite_flag
 
-__all__ = ["AttitudeThrust", "attitude_errors", "attitude_moment", "attitude_control", "THRUST_KINDS"]
+__all__ = ["AttitudeThrust", "AttitudeControl", "attitude_errors", "attitude_moment", "attitude_control",
+           "attitude_thrust", "THRUST_KINDS"]
 
-THRUST_KINDS = ("eq15", "projected", "hover", "constant")
+THRUST_KINDS = ("eq15", "projected", "waypoint", "hover", "constant")
+#: how a Maneuver fills in a "waypoint" thrust's x_c from its neighbours
+WAYPOINT_RULES = ("next", "previous")
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,13 @@ class AttitudeThrust:
       * ``"projected"`` — the bounded alternative ``f = (...) (e3 . R e3)``: the vertical part
         of the position-mode thrust eq. (19); it never exceeds the numerator and goes to
         zero smoothly as the body axis turns horizontal.
+      * ``"waypoint"`` — eq. (19) toward a frozen waypoint x_c, with zero commanded velocity
+        and acceleration: ``f = (kx (x - x_c) + kv v + m g e3) . R e3`` (all three axes, no
+        clamp at zero).  This is the thrust the authors' own simulation of Section 7 uses in
+        its attitude segments.  ``waypoint``: 3 numbers, or a rule the
+        :class:`~geoquad_jax.Maneuver` resolves from the neighbouring position segments:
+        ``"next"`` (default; the next position segment's x_d at its start) or
+        ``"previous"`` (the preceding position segment's x_d at this segment's start).
       * ``"hover"`` — ``f = m g``.
       * ``"constant"`` — ``f = value``.
     """
@@ -38,14 +50,31 @@ class AttitudeThrust:
     kind: str = "eq15"
     c_min: float = 0.1
     value: float | None = None
+    waypoint: tuple | str | None = None
 
     def __post_init__(self):
         if self.kind not in THRUST_KINDS:
             raise ValueError(f"AttitudeThrust.kind must be one of {THRUST_KINDS}, got {self.kind!r}")
         if not (self.c_min > 0 and self.c_min <= 1):
             raise ValueError(f"AttitudeThrust.c_min must be in (0, 1], got {self.c_min}")
-        if self.kind == "constant" and self.value is None:
-            raise ValueError("AttitudeThrust(kind='constant') needs value=")
+        if self.kind == "constant":
+            if self.value is None:
+                raise ValueError("AttitudeThrust(kind='constant') needs value=")
+            v = float(self.value)
+            if not math.isfinite(v):
+                raise ValueError(f"AttitudeThrust value must be finite, got {self.value}")
+            object.__setattr__(self, "value", v)
+        if self.waypoint is not None:
+            if self.kind != "waypoint":
+                raise ValueError(f"waypoint= goes with kind='waypoint', not {self.kind!r}")
+            if isinstance(self.waypoint, str):
+                if self.waypoint not in WAYPOINT_RULES:
+                    raise ValueError(f"waypoint must be 3 numbers or one of {WAYPOINT_RULES}, got {self.waypoint!r}")
+            else:
+                w = np.asarray(self.waypoint, dtype=float)
+                if w.shape != (3,) or not np.all(np.isfinite(w)):
+                    raise ValueError(f"AttitudeThrust waypoint must be 3 finite numbers, got {self.waypoint!r}")
+                object.__setattr__(self, "waypoint", tuple(float(c) for c in w))
 
     @property
     def needs_altitude(self) -> bool:
@@ -96,7 +125,10 @@ def _axis(k, i):
 
 
 def attitude_thrust(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust: AttitudeThrust):
-    """Total thrust in attitude mode (Prop. 2, eq. 15, or an alternative). Returns (f, flags)."""
+    """Total thrust in attitude mode (Prop. 2, eq. 15, or an alternative).
+
+    Returns ``(f, flags, ex, ev)``: the altitude errors (scalars) for the altitude laws, the
+    errors against the waypoint (``(3,)``) for ``"waypoint"``."""
     dtype = s.x.dtype
     c = s.R[2, 2]  # e3 . R e3
     ex3 = s.x[2] - ref.x3d
@@ -110,6 +142,14 @@ def attitude_thrust(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust:
         flags = jnp.where(guard, FLAG_ATTITUDE_THRUST_GUARD, 0).astype(jnp.int32)
     elif thrust.kind == "projected":
         f = num * c
+    elif thrust.kind == "waypoint":
+        if not isinstance(thrust.waypoint, tuple):
+            raise ValueError("AttitudeThrust('waypoint') has no resolved waypoint: give waypoint=(x, y, z), or use "
+                             "it in a Maneuver with a position segment to take it from")
+        E3 = jnp.asarray((0.0, 0.0, 1.0), dtype)
+        ex = s.x - jnp.asarray(thrust.waypoint, dtype)
+        f = _so3.dot(k.kx * ex + k.kv * s.v + p.m * p.g * E3, _so3.mv(s.R, E3))  # eq. (19), x_d = x_c frozen
+        return jnp.asarray(f, dtype), flags, ex, s.v
     elif thrust.kind == "hover":
         f = p.m * p.g + 0.0 * c
     else:
@@ -120,13 +160,17 @@ def attitude_thrust(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust:
 def attitude_control(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust="eq15") -> ControlOutput:
     """Attitude controlled flight mode: moment eq. (11), thrust per ``thrust`` (eq. 15 by default).
 
-    Uses kR, kOmega, and (for the altitude thrust laws) the third component of kx, kv.
+    Uses kR, kOmega, and (for the altitude thrust laws) the third component of kx, kv
+    (all of kx, kv for ``"waypoint"``).  ``ex``, ``ev`` report the altitude errors in their
+    third component (altitude laws), the errors against the waypoint (``"waypoint"``), or zeros.
     """
     thrust = as_thrust(thrust)
     M, eR, eOmega = attitude_moment(s.R, s.omega, ref.Rd, ref.Omegad, ref.Omegad_dot, p.J, k.kR, k.kOmega)
     f, flags, ex3, ev3 = attitude_thrust(s, ref, p, k, thrust)
     z = jnp.zeros((), s.x.dtype)
-    if thrust.needs_altitude:
+    if thrust.kind == "waypoint":
+        ex, ev = ex3, ev3
+    elif thrust.needs_altitude:
         ex = jnp.stack([z, z, ex3])
         ev = jnp.stack([z, z, ev3])
     else:
@@ -145,3 +189,19 @@ def attitude_control(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust
         flags=flags,
     )
     return finite_flag(out)
+
+
+@dataclass(frozen=True)
+class AttitudeControl:
+    """The attitude-mode control law as a value a :class:`~geoquad_jax.Segment` carries:
+    the moment of eq. (11) and the thrust law ``thrust`` (an :class:`AttitudeThrust`, one of
+    :data:`THRUST_KINDS` or a number for a constant thrust; default ``"eq15"``)."""
+
+    thrust: AttitudeThrust = AttitudeThrust()
+    mode = "attitude"
+
+    def __post_init__(self):
+        object.__setattr__(self, "thrust", as_thrust(self.thrust))
+
+    def __call__(self, s: State, ref: AttitudeRef, p: QuadParams, k: Gains) -> ControlOutput:
+        return attitude_control(s, ref, p, k, thrust=self.thrust)

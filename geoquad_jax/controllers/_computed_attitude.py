@@ -80,8 +80,13 @@ def rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot):
     return stack(b1, b2, b3), stack(b1_1, b2_1, b3_1), stack(b1_2, b2_2, b3_2)
 
 
-def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, heading_tol=None):
-    """``(R_c, Omega_c, dOmega_c/dt, flags)`` from A, b1d and two derivatives of each.
+def computed_attitude(A, b1d, R, scale, heading_tol=None, jets=None):
+    """``(R_c, Omega_c, dOmega_c/dt, flags)`` of eqs. (22)-(23), (36) (or (41)-(42), (52)).
+
+    ``A``: the force vector (b3c = -A/||A||); ``b1d``: the desired heading; ``jets``:
+    ``(A', A'', b1d', b1d'')``, the first two time derivatives of each, for the exact
+    Omega_c and its derivative (:func:`rc_jet`); ``None`` gives Omega_c = dOmega_c/dt = 0
+    (the feed-forward dropped).
 
     ``R`` (the current attitude) and ``scale`` (a force scale, m g) define the defined
     fallback used when the construction is degenerate:
@@ -106,9 +111,6 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
     nA = _so3.safe_norm(A)
     degA = nA <= tol * scale
     A = jnp.where(degA, -scale * _so3.mv(R, e3), A)
-    A_dot = jnp.where(degA, zero, A_dot)
-    A_ddot = jnp.where(degA, zero, A_ddot)
-
     b3c = -A / _nz(_so3.safe_norm(A))
 
     htol = tol if heading_tol is None else heading_tol
@@ -121,12 +123,19 @@ def computed_attitude(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot, R, scale, headin
     warnH = _so3.safe_norm(_so3.cross(b3c, b1d)) < HEADING_WARN_SIN * _so3.safe_norm(b1d)
     alt = jnp.where(parallel(_so3.mv(R, e1)), _so3.mv(R, e2), _so3.mv(R, e1))
     b1d = jnp.where(degH, alt, b1d)
-    b1d_dot = jnp.where(degH, zero, b1d_dot)
-    b1d_ddot = jnp.where(degH, zero, b1d_ddot)
 
-    Rc, Rc_dot, Rc_ddot = rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot)
-    Omegac = _so3.vee(_so3.mm(Rc.T, Rc_dot))
-    Omegac_dot = _so3.vee(_so3.mm(Rc.T, Rc_ddot))
+    if jets is None:
+        Rc = rc_from_force(A, b1d)
+        Omegac = Omegac_dot = zero
+    else:
+        A_dot, A_ddot, b1d_dot, b1d_ddot = jets
+        A_dot = jnp.where(degA, zero, A_dot)
+        A_ddot = jnp.where(degA, zero, A_ddot)
+        b1d_dot = jnp.where(degH, zero, b1d_dot)
+        b1d_ddot = jnp.where(degH, zero, b1d_ddot)
+        Rc, Rc_dot, Rc_ddot = rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot)
+        Omegac = _so3.vee(_so3.mm(Rc.T, Rc_dot))
+        Omegac_dot = _so3.vee(_so3.mm(Rc.T, Rc_ddot))
     flags = (
         jnp.where(degA, FLAG_THRUST_DEGENERATE, 0)
         | jnp.where(degH, FLAG_HEADING_DEGENERATE, 0)

@@ -1,55 +1,83 @@
-"""Position controlled flight mode (Section 5): eqs. (17)-(23) with b1c from eq. (36)."""
+"""Position controlled flight mode (Section 5): eqs. (17)-(23) with b1c from eq. (36),
+and the velocity controlled flight mode (Section 6): eqs. (37)-(42) with b1c from eq. (52).
+
+The two modes share one construction: a force vector A (eq. 23 / 42), the thrust
+f = -A . R e3 (eq. 19 / 38), the computed attitude R_c (eq. 22 / 41) and the moment
+(eq. 20 / 39).  Velocity mode is position mode without the k_x e_x term, with v_d in the
+place of x_d' (compare eqs. 19 and 38), so both are written once, in
+:func:`translational_control`.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
 from .. import _so3
-from .._types import ControlOutput, Gains, PositionRef, QuadParams, State
+from .._types import ControlOutput, Gains, PositionRef, QuadParams, State, VelocityRef
 from ._attitude import attitude_moment
 from ._common import e3, finite_flag
 from ._computed_attitude import computed_attitude
 
-__all__ = ["position_control"]
+__all__ = ["position_control", "velocity_control", "translational_control", "PositionControl", "VelocityControl",
+           "FEEDFORWARD_KINDS"]
+
+FEEDFORWARD_KINDS = ("exact", "dropped")
 
 
-def position_control(s: State, ref: PositionRef, p: QuadParams, k: Gains, heading_tol=None) -> ControlOutput:
-    """Geometric position tracking controller.
+def _check_options(feedforward, heading_tol):
+    if feedforward not in FEEDFORWARD_KINDS:
+        raise ValueError(f"feedforward must be one of {FEEDFORWARD_KINDS}, got {feedforward!r}")
+    if heading_tol is not None:
+        try:
+            tol = float(heading_tol)
+        except (TypeError, ValueError) as err:
+            raise TypeError(f"heading_tol must be a number in (0, 1) (a sine) or None, got {heading_tol!r}") from err
+        if not 0.0 < tol < 1.0:
+            raise ValueError(f"heading_tol must be in (0, 1) (a sine), got {heading_tol}")
 
-    ex = x - xd (17), ev = v - xd' (18);
-    f = (kx ex + kv ev + m g e3 - m xd'') . R e3                                  (19)
-    M = -kR eR - kOmega eOmega + Omega x J Omega - J(hat(Omega) R^T Rc Omegac - R^T Rc Omegac')   (20)
-    with eR, eOmega of (21) and R_c of (22)-(23), (36).
 
-    Omega_c and its derivative are exact: the force vector A = -kx ex - kv ev - m g e3 + m xd''
-    is differentiated along the closed-loop model flow, v' = g e3 - (f/m) R e3 (eq. 3) with
-    the thrust f of (19), and v'' = -(f' R e3 + f R hat(Omega) e3)/m with f' from (19) again.
+def translational_control(s: State, p: QuadParams, k: Gains, ex, ev, a_d, a_d1, a_d2, b1d, b1d_dot, b1d_ddot, *,
+                          track_position: bool, heading_tol=None, feedforward: str = "exact") -> ControlOutput:
+    """The shared position / velocity construction (eqs. 19-23, 36 / 38-42, 52).
+
+    ``ex`` (used iff ``track_position``), ``ev``: the errors; ``a_d, a_d1, a_d2``: the
+    commanded acceleration (x_d'' or v_d') and its next two derivatives.
+
+    A = -kx ex - kv ev - m g e3 + m a_d (b3c = -A/||A||, eq. 23 / 42), f = -A . R e3 (19 / 38).
+    With ``feedforward="exact"``, Omega_c and its derivative are exact: A is differentiated
+    along the closed-loop model flow, v' = g e3 - (f/m) R e3 (eq. 3) with the thrust f above,
+    and v'' = -(f' R e3 + f R hat(Omega) e3)/m with f' from (19) again; ``"dropped"`` sets
+    Omega_c = dOmega_c/dt = 0 in the moment (what RotorPy, the Crazyflie firmware and
+    Aerial Gym do; a different controller, not an approximation of this one).
     """
     dtype = s.x.dtype
     E3 = e3(dtype)
     m, g = p.m, p.g
-    ex = s.x - ref.xd  # (17)
-    ev = s.v - ref.xd_dot  # (18)
-    A = -k.kx * ex - k.kv * ev - m * g * E3 + m * ref.xd_ddot  # b3c = -A/||A||, (23)
+    A = ((-k.kx * ex - k.kv * ev) if track_position else (-k.kv * ev)) - m * g * E3 + m * a_d  # (23) / (42)
     b3 = _so3.mv(s.R, E3)  # R e3
-    f = -_so3.dot(A, b3)  # (19)
+    f = -_so3.dot(A, b3)  # (19) / (38)
 
-    # derivatives along the closed-loop model flow (eqs. 2-4 with f of (19))
-    v_dot = g * E3 - (f / m) * b3  # (3)
-    ev_dot = v_dot - ref.xd_ddot
-    A_dot = -k.kx * ev - k.kv * ev_dot + m * ref.xd_dddot
-    b3_dot = _so3.mv(s.R, _so3.cross(s.omega, E3))  # d/dt R e3 = R hat(Omega) e3, (4)
-    f_dot = -(_so3.dot(A_dot, b3) + _so3.dot(A, b3_dot))
-    v_ddot = -(f_dot * b3 + f * b3_dot) / m
-    ev_ddot = v_ddot - ref.xd_dddot
-    A_ddot = -k.kx * ev_dot - k.kv * ev_ddot + m * ref.xd_ddddot
-
-    Rc, Omegac, Omegac_dot, flags = computed_attitude(
-        A, A_dot, A_ddot, ref.b1d, ref.b1d_dot, ref.b1d_ddot, s.R, m * g, heading_tol
-    )
-    M, eR, eOmega = attitude_moment(s.R, s.omega, Rc, Omegac, Omegac_dot, p.J, k.kR, k.kOmega)  # (20)-(21)
+    if feedforward == "exact":
+        # derivatives along the closed-loop model flow (eqs. 2-4 with f of (19) / (38))
+        v_dot = g * E3 - (f / m) * b3  # (3)
+        ev_dot = v_dot - a_d
+        A_dot = ((-k.kx * ev - k.kv * ev_dot) if track_position else (-k.kv * ev_dot)) + m * a_d1
+        b3_dot = _so3.mv(s.R, _so3.cross(s.omega, E3))  # d/dt R e3 = R hat(Omega) e3, (4)
+        f_dot = -(_so3.dot(A_dot, b3) + _so3.dot(A, b3_dot))
+        v_ddot = -(f_dot * b3 + f * b3_dot) / m
+        ev_ddot = v_ddot - a_d1
+        A_ddot = ((-k.kx * ev_dot - k.kv * ev_ddot) if track_position else (-k.kv * ev_ddot)) + m * a_d2
+        jets = (A_dot, A_ddot, b1d_dot, b1d_ddot)
+    else:
+        jets = None
+    Rc, Omegac, Omegac_dot, flags = computed_attitude(A, b1d, s.R, m * g, heading_tol, jets=jets)
+    M, eR, eOmega = attitude_moment(s.R, s.omega, Rc, Omegac, Omegac_dot, p.J, k.kR, k.kOmega)  # (20)-(21) / (39)-(40)
     out = ControlOutput(
         f=f,
         M=M,
-        ex=ex,
+        ex=ex if track_position else jnp.zeros(3, dtype),
         ev=ev,
         eR=eR,
         eOmega=eOmega,
@@ -60,3 +88,67 @@ def position_control(s: State, ref: PositionRef, p: QuadParams, k: Gains, headin
         flags=flags,
     )
     return finite_flag(out)
+
+
+def position_control(s: State, ref: PositionRef, p: QuadParams, k: Gains, heading_tol=None,
+                     feedforward: str = "exact") -> ControlOutput:
+    """Geometric position tracking controller (Section 5).
+
+    ex = x - xd (17), ev = v - xd' (18);
+    f = (kx ex + kv ev + m g e3 - m xd'') . R e3                                  (19)
+    M = -kR eR - kOmega eOmega + Omega x J Omega - J(hat(Omega) R^T Rc Omegac - R^T Rc Omegac')   (20)
+    with eR, eOmega of (21) and R_c of (22)-(23), (36).  See :func:`translational_control`.
+    """
+    ex = s.x - ref.xd  # (17)
+    ev = s.v - ref.xd_dot  # (18)
+    return translational_control(s, p, k, ex, ev, ref.xd_ddot, ref.xd_dddot, ref.xd_ddddot, ref.b1d, ref.b1d_dot,
+                                 ref.b1d_ddot, track_position=True, heading_tol=heading_tol, feedforward=feedforward)
+
+
+def velocity_control(s: State, ref: VelocityRef, p: QuadParams, k: Gains, heading_tol=None,
+                     feedforward: str = "exact") -> ControlOutput:
+    """Geometric velocity tracking controller (Section 6).
+
+    ev = v - vd (37);  f = (kv ev + m g e3 - m vd') . R e3 (38);  M of (39) with eR, eOmega of
+    (40) and R_c of (41)-(42), (52).  ``ex`` is reported as zeros (position is not tracked).
+    """
+    ev = s.v - ref.vd  # (37)
+    return translational_control(s, p, k, None, ev, ref.vd_dot, ref.vd_ddot, ref.vd_dddot, ref.b1d, ref.b1d_dot,
+                                 ref.b1d_ddot, track_position=False, heading_tol=heading_tol, feedforward=feedforward)
+
+
+@dataclass(frozen=True)
+class PositionControl:
+    """The position-mode control law (eqs. 19-23, 36) as a value a :class:`~geoquad_jax.Segment` carries.
+
+    feedforward: ``"exact"`` (default; Omega_c, dOmega_c/dt exact along the closed-loop flow)
+      or ``"dropped"`` (both set to 0).
+    heading_tol: below this sine of the angle between b1d and b3c, Proj[b1d] (eq. 36) counts
+      as degenerate and the flagged fallback of :func:`~geoquad_jax.computed_attitude` is used
+      (None: sqrt(eps), i.e. the bare eq. 36).
+    """
+
+    feedforward: str = "exact"
+    heading_tol: float | None = None
+    mode = "position"
+
+    def __post_init__(self):
+        _check_options(self.feedforward, self.heading_tol)
+
+    def __call__(self, s: State, ref: PositionRef, p: QuadParams, k: Gains) -> ControlOutput:
+        return position_control(s, ref, p, k, self.heading_tol, self.feedforward)
+
+
+@dataclass(frozen=True)
+class VelocityControl:
+    """The velocity-mode control law (eqs. 38-42, 52); options as :class:`PositionControl`."""
+
+    feedforward: str = "exact"
+    heading_tol: float | None = None
+    mode = "velocity"
+
+    def __post_init__(self):
+        _check_options(self.feedforward, self.heading_tol)
+
+    def __call__(self, s: State, ref: VelocityRef, p: QuadParams, k: Gains) -> ControlOutput:
+        return velocity_control(s, ref, p, k, self.heading_tol, self.feedforward)

@@ -1,0 +1,62 @@
+"""The one-step map: command -> reference sample -> controller -> (rotor saturation through
+the mixer, eq. 1) -> dynamics eqs. (2)-(5) -> one integrator step, with the controller
+re-evaluated at every stage and ``lax.switch`` on the maneuver segment.  Single vehicle."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._dynamics import dynamics, saturate_wrench
+from ._integrators import INTEGRATORS
+from ._maneuver import Maneuver, as_maneuver
+from ._types import Gains, QuadParams, State
+
+__all__ = ["make_step", "closed_loop"]
+
+
+def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=None):
+    """The closed-loop vector field ``F(state, t) -> (StateDot, ControlOutput)`` of segment ``idx``."""
+
+    def F(s, t):
+        out = maneuver.control(s, t, idx, p, k)
+        f, M = out.f, out.M
+        if motor_limit is not None:
+            f, M, _ = saturate_wrench(f, M, p, motor_limit)
+        return dynamics(s, f, M, p), out
+
+    return F
+
+
+class _Step:
+    """``step(state, n, p, k) -> (next_state, out, segment, mode)``: one step from t = n dt;
+    ``out`` is the ControlOutput at the start of the step.  ``step.sample(state, n, p, k)
+    -> (out, segment, mode)``: the control at sample n without stepping, in the segment of
+    the step that ends there (the last sample of a rollout)."""
+
+    def __init__(self, maneuver, dt, integrator, motor_limit):
+        self.maneuver, self.dt, self.motor_limit = maneuver, dt, motor_limit
+        self.method = INTEGRATORS[integrator]
+
+    def _t(self, n, dtype):
+        return jnp.asarray(n, dtype) * jnp.asarray(self.dt, dtype)
+
+    def __call__(self, s: State, n, p: QuadParams, k: Gains):
+        m = self.maneuver
+        idx = m.segment_index(n, self.dt)
+        F = closed_loop(m, p, k, idx, self.motor_limit)
+        s_next, out = self.method(F, s, self._t(n, s.x.dtype), jnp.asarray(self.dt, s.x.dtype))
+        return s_next, out, idx, m.mode_at(idx)
+
+    def sample(self, s: State, n, p: QuadParams, k: Gains):
+        m = self.maneuver
+        idx = m.segment_index(jnp.maximum(jnp.asarray(n, jnp.int32) - 1, 0), self.dt)
+        return m.control(s, self._t(n, s.x.dtype), idx, p, k), idx, m.mode_at(idx)
+
+
+def make_step(maneuver, dt: float, integrator: str = "rk4", motor_limit: float | None = None):
+    """The pure one-step map ``step(state, n, p, k) -> (next_state, out, segment, mode)`` that
+    every rollout scans (``n``: the integer step index, t = n dt; ``out``: the ControlOutput at
+    the start of the step).  ``maneuver``: a Maneuver, Segment or command."""
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; choose one of {sorted(INTEGRATORS)}")
+    return _Step(as_maneuver(maneuver), dt, integrator, motor_limit)
