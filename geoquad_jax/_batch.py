@@ -18,7 +18,15 @@ from ._rollout import LAYOUTS, Batch, final_summary, rollout, trajectory_summary
 from ._simulate import check_commands, trajectory_from
 from ._types import ControlOutput, Gains, QuadParams, State
 from ._types import _pytree as _pytree_dc
-from ._validate import validate_gains, validate_options, validate_params, validate_time
+from ._validate import (
+    validate_gains,
+    validate_gains_batch,
+    validate_options,
+    validate_params,
+    validate_params_batch,
+    validate_state_batch,
+    validate_time,
+)
 
 __all__ = ["simulate_batch", "BatchFinal", "DEFAULT_CHUNK"]
 
@@ -139,12 +147,15 @@ def simulate_batch(
     B = _check_batched_tree(s0, "s0", lambda t: None)
     if B < 1:
         raise ValueError("the batch is empty")
+    validate_state_batch(s0)
     if params_batched:
-        _check_batched_tree(params, "params", validate_params, B)
+        _check_batched_tree(params, "params", validate_params, B)  # shapes (vehicle 0)
+        validate_params_batch(params)  # values (every vehicle)
     else:
         validate_params(params)
     if gains_batched:
         _check_batched_tree(gains, "gains", validate_gains, B)
+        validate_gains_batch(gains)
     else:
         validate_gains(gains)
     n_steps = validate_time(dt, t_final)

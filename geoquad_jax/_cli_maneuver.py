@@ -10,7 +10,7 @@ NAMED = ("paper",)
 
 def add_parser(sub):
     from ._integrators import INTEGRATORS
-    from .cli import add_common, open_unit, positive_float
+    from .cli import add_common, finite_float, open_unit, positive_float
     from .controllers import THRUST_KINDS
 
     p = sub.add_parser(
@@ -25,15 +25,23 @@ def add_parser(sub):
     p.add_argument("--integrator", default="rk4", choices=sorted(INTEGRATORS), help="(default rk4)")
     p.add_argument(
         "--thrust",
-        default="projected",
+        default="waypoint",
         choices=[k for k in THRUST_KINDS if k != "constant"],
-        help="attitude-mode thrust law for segments (b), (d) (default projected; eq15 = Prop. 2 guarded)",
+        help="attitude-mode thrust law for segments (b), (d) (default waypoint: eq. 19 toward x_c, as the "
+             "authors' own simulation; projected = vertical part of eq. 19; eq15 = Prop. 2 guarded)",
+    )
+    p.add_argument(
+        "--min-thrust",
+        type=finite_float,
+        default=None,
+        help="floor the attitude-mode thrust at this value [N] (e.g. 0: rotors cannot push; default: no floor)",
     )
     p.add_argument(
         "--heading-tol",
         type=open_unit,
         default=None,
-        help="sine in (0, 1) below which Proj[b1d] counts as degenerate (default: the Section 7 value, 0.1)",
+        help="sine in (0, 1) below which Proj[b1d] counts as degenerate (default: none, the bare eq. 36; "
+             "the projected thrust needs 0.1)",
     )
     p.add_argument("--unscaled-gains", action="store_true", help="kx = 16, kv = 5.6 instead of 16 m, 5.6 m")
     add_common(p)
@@ -53,33 +61,42 @@ def run(args) -> int:
 
     import geoquad_jax as gq
 
-    from .maneuvers import SECTION7_HEADING_TOL
-    from .plots import format_table, plot_maneuver, segment_end_table
+    from .plots import plot_maneuver
 
     dtype = jnp.float64 if args.x64 else jnp.float32
-    htol = SECTION7_HEADING_TOL if args.heading_tol is None else args.heading_tol
-    man = gq.maneuvers.paper_section7(thrust=args.thrust, heading_tol=htol)
+    thrust = gq.AttitudeThrust(kind=args.thrust, min_thrust=args.min_thrust)
+    man = gq.maneuvers.paper_section7(thrust=thrust, heading_tol=args.heading_tol)
     p = gq.QuadParams.paper(dtype)
     k = gq.Gains.paper(p, mass_scaled=not args.unscaled_gains, dtype=dtype)
     s0 = gq.State.hover(dtype=dtype)
     tr = gq.simulate(s0, man, p, k, dt=args.dt, t_final=args.t_final, integrator=args.integrator)
-    rows = segment_end_table(tr, man)
-    x3 = np.asarray(tr.state.x[:, 2])
-    seg = np.asarray(tr.segment)
-    lost = None
-    if np.any(seg == 1):
-        i0 = np.nonzero(seg == 1)[0]
-        lost = float(x3[i0].max() - x3[i0[0]])  # altitude is -x3: a rise of x3 is a loss
+    rep = gq.maneuvers.section7_report(tr, man)
+    label = args.thrust + ("" if args.min_thrust is None else f", floor {args.min_thrust:g} N")
     png = os.path.join(args.out, "maneuver_paper.png")
-    plot_maneuver(tr, man, png, title=f"Section 7 maneuver ({args.thrust} thrust in attitude mode, dt={args.dt:g}, {jnp.dtype(dtype).name})")
-    print(f"Section 7 maneuver, {args.integrator}, dt = {args.dt:g}, {jnp.dtype(dtype).name}, attitude thrust: {args.thrust}")
-    print(format_table(rows))
-    if lost is not None:
-        print(f"altitude lost during segment (b): {lost:.3f} m (the paper: 'about 1 meter')")
-    fl = int(np.asarray(tr.flags)[-1])
-    if fl:
-        print("flags raised during the run:", "; ".join(gq.describe_flags(fl)))
+    plot_maneuver(tr, man, png, title=f"Section 7 maneuver ({label} thrust in attitude mode, dt={args.dt:g}, "
+                                      f"{jnp.dtype(dtype).name})")
+    print(f"Section 7 maneuver, {args.integrator}, dt = {args.dt:g}, {jnp.dtype(dtype).name}, attitude thrust: {label}")
+    hdr = f"{'seg':>3} {'mode':>9} {'t_end':>7} {'|ex|':>10} {'|ev|':>10} {'Psi':>10} {'|eOmega|':>10} {'min f':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rep["segments"]:
+        mf = f"{r['min_thrust']:9.2f}" if "min_thrust" in r else " " * 9
+        print(f"{r['segment']:>3} {r['mode']:>9} {r['t_end']:7.3f} {r['ex']:10.3e} {r['ev']:10.3e} {r['Psi']:10.3e} "
+              f"{r['eOmega']:10.3e} {mf}")
+    if "altitude_lost_b" in rep:
+        print(f"altitude lost during segment (b): {rep['altitude_lost_b']:.3f} m (the paper: 'about 1 meter')")
+    if "x_at_c_start" in rep:
+        xs = ", ".join(f"{v:.3f}" for v in rep["x_at_c_start"])
+        xds = ", ".join(f"{v:.3f}" for v in rep["xd_at_c_start"])
+        print(f"x at the start of (c), t = {rep['t_c_start']:g}: [{xs}]  (x_d there: [{xds}])")
+    print("flags raised during the run:", "; ".join(rep["flag_names"]) if rep["flags"] else "none")
+    rep.update(dt=args.dt, integrator=args.integrator, thrust=args.thrust, min_thrust=args.min_thrust,
+               heading_tol=args.heading_tol, dtype=jnp.dtype(dtype).name, t_final=args.t_final,
+               command="geoquad maneuver paper" + (" --x64" if args.x64 else "")
+               + ("" if args.thrust == "waypoint" else f" --thrust {args.thrust}")
+               + ("" if args.min_thrust is None else f" --min-thrust {args.min_thrust:g}")
+               + ("" if args.heading_tol is None else f" --heading-tol {args.heading_tol:g}"))
     with open(os.path.join(args.out, "maneuver_paper.json"), "w") as fh:
-        json.dump({"segments": rows, "altitude_lost_b": lost, "flags": fl, "dt": args.dt, "thrust": args.thrust}, fh, indent=2)
+        json.dump(rep, fh, indent=2)
     print(f"figure written to {os.path.abspath(png)}")
     return 0

@@ -37,7 +37,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from ._step import make_step
-from ._types import FLAG_NONFINITE, ControlOutput, State
+from ._so3 import orthogonality_error
+from ._types import FLAG_NONFINITE, FLAG_R_NOT_ROTATION, ROTATION_DRIFT_TOL, ControlOutput, State
 from ._validate import input_flags
 
 __all__ = [
@@ -168,7 +169,7 @@ def rollout(maneuver, s0: State, params, gains, summary: Summary, *, dt: float, 
 
     if remat:
         scan_step = jax.checkpoint(scan_step)
-    carry = (s0, vflags0(s0, params).astype(jnp.int32), vinit(s0))
+    carry = (s0, vflags0(s0, params, gains).astype(jnp.int32), vinit(s0))
     if summary.record is None or save_every == 1:
         carry, recs = lax.scan(scan_step, carry, jnp.arange(n_steps, dtype=jnp.int32))
     else:
@@ -198,7 +199,10 @@ def make_body(summary: Summary, *, dt: float, n_steps: int, integrator: str = "r
         ok = finite_state(s_next)
         info = StepInfo(n=n, state=s, out=out.replace(flags=fl), segment=idx, mode=mode, finite=ok, params=p, gains=k)
         ss = summary.update(ss, info)
-        fl = fl | jnp.where(ok, 0, FLAG_NONFINITE).astype(jnp.int32)
+        # what the step did to the state shows from the next sample on
+        drift = orthogonality_error(s_next.R) > ROTATION_DRIFT_TOL
+        fl = fl | jnp.where(ok, 0, FLAG_NONFINITE).astype(jnp.int32) | jnp.where(drift, FLAG_R_NOT_ROTATION, 0).astype(
+            jnp.int32)
         frozen = (fl & FLAG_NONFINITE) != 0
         if summary.stop is not None:
             frozen = frozen | summary.stop(ss)
@@ -213,8 +217,8 @@ def make_body(summary: Summary, *, dt: float, n_steps: int, integrator: str = "r
         return StepInfo(n=jnp.asarray(n_steps, jnp.int32), state=s, out=out.replace(flags=fl), segment=idx, mode=mode,
                         finite=ok, params=p, gains=k)
 
-    def flags0(s, p):
-        return input_flags(s, p)
+    def flags0(s, p, k):
+        return input_flags(s, p, k)
 
     def finish(ss, fin, recs):
         return summary.finalize(ss, fin, recs)
@@ -227,7 +231,7 @@ def make_body(summary: Summary, *, dt: float, n_steps: int, integrator: str = "r
         vm = lambda f, ax: jax.vmap(f, in_axes=tuple(-1 if a else None for a in ax), out_axes=-1)  # noqa: E731
         vfinal = vm(final, (True, True, mb, pb, kb))
         vinit = vm(summary.init, (True,))
-        vflags0 = vm(flags0, (True, pb))
+        vflags0 = vm(flags0, (True, pb, kb))
 
         def vfinish(ss, fin, recs):  # the summary's finalize is single-vehicle too
             if recs is None:

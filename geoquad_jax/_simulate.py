@@ -72,24 +72,44 @@ def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_
 _simulate = top_level_jit(_simulate, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"))
 
 
-def check_commands(maneuver: Maneuver):
-    """Sample each segment's command at its start time; a non-finite value is an error.
+_REF_SHAPES = {"xd": (3,), "xd_dot": (3,), "xd_ddot": (3,), "xd_dddot": (3,), "xd_ddddot": (3,), "b1d": (3,),
+               "b1d_dot": (3,), "b1d_ddot": (3,), "vd": (3,), "vd_dot": (3,), "vd_ddot": (3,), "vd_dddot": (3,),
+               "Rd": (3, 3), "Omegad": (3,), "Omegad_dot": (3,), "x3d": (), "x3d_dot": (), "x3d_ddot": ()}
 
-    Skipped for commands whose ``params`` are traced (batched), where the per-sample
-    FLAG_NONFINITE reports it instead."""
+
+def check_commands(maneuver: Maneuver):
+    """Sample each segment's command at its start time: every output must have its shape
+    (x_d, v_d, b1d (3,), R_d (3, 3), x3d ()), be finite, and R_d must be a rotation;
+    otherwise a ValueError.
+
+    Skipped for commands whose ``params`` are traced (batched); the controllers then flag a
+    non-finite or invalid command per sample (FLAG_NONFINITE, FLAG_BAD_COMMAND)."""
+    from ._validate import rotation_tol
+
     for i, seg in enumerate(maneuver.segments):
         c = seg.command
         if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(c.params)):
             continue
+        where = f"the command of segment {i} ({type(c).__name__}) at t = {seg.t_start}"
         ref = c.sample(jnp.asarray(seg.t_start, jnp.result_type(float)))
         for name, val in vars(ref).items():
             if isinstance(val, jax.core.Tracer):  # inside someone's jit: cannot look
                 return
             a = np.asarray(val)
+            want = _REF_SHAPES.get(name)
+            if want is not None and a.shape != want:
+                raise ValueError(f"{where}: {name} has shape {a.shape}, expected {want} (a command returns "
+                                 f"{'(3,) vectors' if want == (3,) else want})")
             if not np.all(np.isfinite(a)):
-                raise ValueError(
-                    f"the command of segment {i} ({type(c).__name__}) is not finite at t = {seg.t_start}: {name} = {a}"
-                )
+                raise ValueError(f"{where} is not finite: {name} = {a}")
+        if hasattr(ref, "Rd"):
+            Rd = np.asarray(ref.Rd, np.float64)
+            orth = np.linalg.norm(Rd.T @ Rd - np.eye(3))
+            det = np.linalg.det(Rd)
+            tol = max(rotation_tol(np.asarray(ref.Rd).dtype), 1e-5)
+            if orth > tol or abs(det - 1.0) > tol:
+                raise ValueError(f"{where}: R_d is not a rotation matrix (||R_d^T R_d - I|| = {orth:.3g}, "
+                                 f"det = {det:.6g}); build it with so3.exp or so3.project_to_so3")
 
 
 def simulate(

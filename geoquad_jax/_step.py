@@ -9,20 +9,24 @@ import jax.numpy as jnp
 from ._dynamics import dynamics, saturate_wrench
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, as_maneuver
-from ._types import Gains, QuadParams, State
+from ._types import FLAG_MOTOR_SATURATED, Gains, QuadParams, State
 
 __all__ = ["make_step", "closed_loop"]
 
 
 def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=None):
-    """The closed-loop vector field ``F(state, t) -> (StateDot, ControlOutput)`` of segment ``idx``."""
+    """The closed-loop vector field ``F(state, t) -> (StateDot, ControlOutput)`` of segment ``idx``.
+
+    With ``motor_limit``, each rotor thrust of eq. (1) is clipped to ``[0, motor_limit]``; the
+    ControlOutput then carries the applied (clipped) f and M, and FLAG_MOTOR_SATURATED where a
+    rotor was clipped (the commanded wrench is the controller's: ``maneuver.control``)."""
 
     def F(s, t):
         out = maneuver.control(s, t, idx, p, k)
-        f, M = out.f, out.M
-        if motor_limit is not None:
-            f, M, _ = saturate_wrench(f, M, p, motor_limit)
-        return dynamics(s, f, M, p), out
+        if motor_limit is not None:  # out then holds the APPLIED wrench, and the flag says it was clipped
+            f, M, sat = saturate_wrench(out.f, out.M, p, motor_limit)
+            out = out.replace(f=f, M=M, flags=out.flags | jnp.where(sat, FLAG_MOTOR_SATURATED, 0).astype(jnp.int32))
+        return dynamics(s, out.f, out.M, p), out
 
     return F
 

@@ -30,7 +30,12 @@ __all__ = [
     "FLAG_BAD_INITIAL_R",
     "FLAG_BAD_PARAMS",
     "FLAG_HEADING_NEAR_DEGENERATE",
+    "FLAG_R_NOT_ROTATION",
+    "FLAG_MOTOR_SATURATED",
+    "FLAG_BAD_COMMAND",
+    "FLAG_BAD_GAINS",
     "HEADING_WARN_SIN",
+    "ROTATION_DRIFT_TOL",
     "FLAG_NAMES",
     "describe_flags",
 ]
@@ -41,19 +46,28 @@ Array = Any
 FLAG_THRUST_DEGENERATE = 1  # eq. (24)/(43) violated: ||-kx ex - kv ev - m g e3 + m xdd|| ~ 0
 FLAG_HEADING_DEGENERATE = 2  # b1d (nearly) parallel to b3c: Proj[b1d] of eq. (36)/(52) undefined
 FLAG_ATTITUDE_THRUST_GUARD = 4  # eq. (16) violated: |e3 . R e3| below the guard of eq. (15)
-FLAG_NONFINITE = 8  # a state or command value is not finite
+FLAG_NONFINITE = 8  # a state or control value is not finite (the sample is frozen from then on)
 FLAG_BAD_INITIAL_R = 16  # (batched input) initial R is not a rotation
-FLAG_BAD_PARAMS = 32  # (batched input) m <= 0 or J not symmetric positive definite
+FLAG_BAD_PARAMS = 32  # (batched input) m <= 0, J not SPD, d or c_tf zero, or a non-finite value
 FLAG_HEADING_NEAR_DEGENERATE = 64  # sin(b3c, b1d) < HEADING_WARN_SIN: eq. (36) exact but Omega_c ~ 1/sin is large
+FLAG_R_NOT_ROTATION = 128  # the integrated R left SO(3): ||R^T R - I|| above ROTATION_DRIFT_TOL
+FLAG_MOTOR_SATURATED = 256  # a rotor thrust of eq. (1) was clipped to [0, motor_limit]
+FLAG_BAD_COMMAND = 512  # the command is invalid there (R_d not a rotation, or a non-finite command value)
+FLAG_BAD_GAINS = 1024  # (batched input) a gain is not finite and > 0
 HEADING_WARN_SIN = 0.05
+ROTATION_DRIFT_TOL = 1e-3
 FLAG_NAMES = {
     FLAG_THRUST_DEGENERATE: "thrust direction degenerate (eq. 24/43)",
     FLAG_HEADING_DEGENERATE: "b1d parallel to b3c (eq. 36/52)",
     FLAG_ATTITUDE_THRUST_GUARD: "e3.Re3 below the eq. (15) guard (eq. 16)",
-    FLAG_NONFINITE: "non-finite state or command",
+    FLAG_NONFINITE: "non-finite state or control",
     FLAG_BAD_INITIAL_R: "initial R not in SO(3)",
-    FLAG_BAD_PARAMS: "m <= 0 or J not SPD",
+    FLAG_BAD_PARAMS: "bad params (m <= 0, J not SPD, d or c_tf zero, or a non-finite value)",
     FLAG_HEADING_NEAR_DEGENERATE: f"b1d within asin({HEADING_WARN_SIN}) of b3c: Omega_c ~ 1/sin large (eq. 36/52)",
+    FLAG_R_NOT_ROTATION: f"R left SO(3) (||R^T R - I|| > {ROTATION_DRIFT_TOL:g})",
+    FLAG_MOTOR_SATURATED: "a rotor thrust was clipped to [0, motor_limit] (eq. 1)",
+    FLAG_BAD_COMMAND: "command invalid (R_d not a rotation, or a non-finite command value)",
+    FLAG_BAD_GAINS: "a gain is not finite and > 0",
 }
 
 

@@ -12,9 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _so3
-from ._types import FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, Gains, QuadParams, State
+from ._types import FLAG_BAD_GAINS, FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, Gains, QuadParams, State
 
-__all__ = ["validate_state", "validate_params", "validate_gains", "validate_time", "validate_options", "rotation_tol",
+#: the step counter is int32
+MAX_STEPS = 2**31 - 2
+
+__all__ = ["validate_state", "validate_state_batch", "validate_params", "validate_params_batch",
+           "validate_gains_batch", "validate_gains", "validate_time", "validate_options", "rotation_tol",
            "input_flags"]
 
 
@@ -41,6 +45,7 @@ def validate_state(s: State, name="state"):
     _shape(f"{name}.v", s.v, (3,))
     _shape(f"{name}.R", s.R, (3, 3))
     _shape(f"{name}.omega", s.omega, (3,))
+    _float_dtypes(s, name)
     for fld in ("x", "v", "R", "omega"):
         a = getattr(s, fld)
         if _concrete(a) and not np.all(np.isfinite(np.asarray(a))):
@@ -57,12 +62,82 @@ def validate_state(s: State, name="state"):
             )
 
 
+def _float_dtypes(tree, name):
+    """Every leaf float32 or float64 (complex, integer or 16-bit floats are refused: the
+    tolerances and flags are set for these two)."""
+    for fld, a in vars(tree).items():
+        dt = np.dtype(jnp.result_type(a))
+        if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise TypeError(f"{name}.{fld} must be float32 or float64, got {dt} (cast with .astype(jnp.float32))")
+
+
+def validate_state_batch(s: State, name="s0"):
+    """Every vehicle of a batched (batch last) State: finite, and R a rotation (where concrete).
+    Raises naming the first bad vehicle."""
+    _float_dtypes(s, name)
+    if not _concrete(s.x, s.v, s.R, s.omega):
+        return
+    for fld in ("x", "v", "R", "omega"):
+        a = np.asarray(getattr(s, fld))
+        bad = ~np.all(np.isfinite(a.reshape(-1, a.shape[-1])), axis=0)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"{name}.{fld} of vehicle {i} has non-finite entries ({int(bad.sum())} vehicles bad)")
+    R = np.moveaxis(np.asarray(s.R, np.float64), -1, 0)
+    tol = rotation_tol(jnp.asarray(s.R).dtype)
+    orth = np.linalg.norm(np.swapaxes(R, 1, 2) @ R - np.eye(3), axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = (orth > tol) | (np.abs(det - 1.0) > tol)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{name}.R of vehicle {i} is not a rotation matrix: ||R^T R - I|| = {orth[i]:.3g}, "
+                         f"det R = {det[i]:.6g} (tolerance {tol:.1g}; {int(bad.sum())} vehicles bad)")
+
+
+def validate_params_batch(p: QuadParams):
+    """Every vehicle of batched (batch last) params, vectorized; raises naming the first bad one."""
+    _float_dtypes(p, "params")
+    if not _concrete(p.m, p.J, p.d, p.c_tf, p.g):
+        return
+    B = np.shape(p.m)[-1]
+    sc = {f: np.broadcast_to(np.asarray(getattr(p, f), np.float64), (B,)) for f in ("m", "d", "c_tf", "g")}
+    J = np.moveaxis(np.asarray(p.J, np.float64), -1, 0)
+    fin = np.all(np.isfinite(J.reshape(B, -1)), axis=1)
+    for v in sc.values():
+        fin &= np.isfinite(v)
+    sym = np.all(np.abs(J - np.swapaxes(J, 1, 2)) <= 1e-6 * np.abs(J).reshape(B, -1).max(axis=1)[:, None, None] + 1e-300,
+                 axis=(1, 2))
+    ev = np.linalg.eigvalsh(0.5 * (np.where(fin[:, None, None], J, np.eye(3)) + np.swapaxes(np.where(
+        fin[:, None, None], J, np.eye(3)), 1, 2)))
+    checks = [("not finite", ~fin), ("m <= 0", ~(sc["m"] > 0)), ("d == 0 (mixer of eq. 1 singular)", sc["d"] == 0),
+              ("c_tf == 0 (mixer of eq. 1 singular)", sc["c_tf"] == 0), ("J not symmetric", fin & ~sym),
+              ("J not positive definite", fin & (ev.min(axis=1) <= 0))]
+    for what, bad in checks:
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"params of vehicle {i}: {what} ({int(bad.sum())} of {B} vehicles)")
+
+
+def validate_gains_batch(k: Gains):
+    """Every vehicle of batched (batch last) gains: finite and > 0; raises naming the first bad one."""
+    for fld in ("kx", "kv", "kR", "kOmega"):
+        a = getattr(k, fld)
+        if not _concrete(a):
+            continue
+        v = np.asarray(a, np.float64)
+        bad = ~np.all(np.isfinite(v) & (v > 0), axis=tuple(range(v.ndim - 1))) if v.ndim > 1 else ~(np.isfinite(v) & (v > 0))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"gains.{fld} of vehicle {i} must be finite and > 0 ({int(bad.sum())} vehicles bad)")
+
+
 def validate_params(p: QuadParams):
     if not isinstance(p, QuadParams):
         raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(p).__name__}")
     for fld in ("m", "d", "c_tf", "g"):
         _shape(f"params.{fld}", getattr(p, fld), ())
     _shape("params.J", p.J, (3, 3))
+    _float_dtypes(p, "params")
     if not _concrete(p.m, p.J, p.d, p.c_tf, p.g):
         return
     vals = {f: float(np.asarray(getattr(p, f))) for f in ("m", "d", "c_tf", "g")}
@@ -94,6 +169,9 @@ def validate_gains(k: Gains):
         s = tuple(np.shape(a))
         if s not in ((), (3,)):
             raise ValueError(f"gains.{fld} must be a scalar or have shape (3,), got {s}")
+        if not np.issubdtype(np.dtype(jnp.result_type(a)), np.floating) and not np.issubdtype(
+                np.dtype(jnp.result_type(a)), np.integer):
+            raise TypeError(f"gains.{fld} must be real, got {jnp.result_type(a)}")
         if _concrete(a):
             v = np.asarray(a)
             if not np.all(np.isfinite(v)) or np.any(v <= 0):
@@ -111,6 +189,9 @@ def validate_time(dt, t_final) -> int:
         raise ValueError(f"dt must be finite and > 0, got {dt}")
     if not np.isfinite(t_final) or t_final < dt:
         raise ValueError(f"t_final must be finite and >= dt = {dt}, got {t_final}")
+    if t_final / dt > MAX_STEPS:
+        raise ValueError(f"t_final / dt = {t_final / dt:.3g} steps is more than the {MAX_STEPS} an int32 step counter "
+                         "allows; use a larger dt or a shorter horizon")
     n = int(round(t_final / dt))
     if abs(n * dt - t_final) > 1e-9 * max(1.0, t_final) + 1e-6 * dt:
         raise ValueError(f"t_final = {t_final} is not a whole number of steps dt = {dt} (t_final/dt = {t_final / dt})")
@@ -137,8 +218,10 @@ def validate_options(integrator: str, save_every: int, n_steps: int, motor_limit
     return motor_limit
 
 
-def input_flags(s: State, p: QuadParams):
-    """Per-sample flags for inputs that are traced (batched), where Python cannot raise."""
+def input_flags(s: State, p: QuadParams, k: Gains | None = None):
+    """Per-sample flags for inputs that are traced (batched), where Python cannot raise:
+    FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS (m <= 0, J not SPD, d or c_tf zero, anything
+    non-finite), FLAG_BAD_GAINS (a gain not finite and > 0)."""
     dtype = s.x.dtype
     tol = rotation_tol(dtype)
     R = s.R
@@ -152,5 +235,12 @@ def input_flags(s: State, p: QuadParams):
     m2 = J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]
     m3 = _so3.dot(J[:, 0], _so3.cross(J[:, 1], J[:, 2]))
     spd = sym & (m1 > 0) & (m2 > 0) & (m3 > 0)
-    badp = ~(spd & (p.m > 0) & (p.d != 0) & (p.c_tf != 0))
-    return (jnp.where(badR, FLAG_BAD_INITIAL_R, 0) | jnp.where(badp, FLAG_BAD_PARAMS, 0)).astype(jnp.int32)
+    fin = jnp.all(jnp.isfinite(J)) & jnp.isfinite(p.m) & jnp.isfinite(p.d) & jnp.isfinite(p.c_tf) & jnp.isfinite(p.g)
+    badp = ~(fin & spd & (p.m > 0) & (p.d != 0) & (p.c_tf != 0))
+    fl = jnp.where(badR, FLAG_BAD_INITIAL_R, 0) | jnp.where(badp, FLAG_BAD_PARAMS, 0)
+    if k is not None:
+        okk = jnp.asarray(True)
+        for a in (k.kx, k.kv, k.kR, k.kOmega):
+            okk = okk & jnp.all(jnp.isfinite(a) & (a > 0))
+        fl = fl | jnp.where(okk, 0, FLAG_BAD_GAINS)
+    return fl.astype(jnp.int32)

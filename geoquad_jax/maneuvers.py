@@ -11,7 +11,7 @@ from ._commands import AttitudeCommand, PositionCommand, VelocityCommand
 from ._maneuver import Maneuver, Segment
 from .controllers import AttitudeControl, PositionControl, VelocityControl
 
-__all__ = ["paper_section7", "hover", "SECTION7_X3D", "SECTION7_HEADING_TOL"]
+__all__ = ["paper_section7", "section7_report", "hover", "SECTION7_X3D", "SECTION7_HEADING_TOL"]
 
 # Altitude commands for the attitude segments under the altitude thrust laws ("eq15",
 # "projected"), which the paper does not print: each holds the altitude that the preceding
@@ -97,3 +97,49 @@ def hover(x=(0.0, 0.0, 0.0), b1d=(1.0, 0.0, 0.0), heading_tol: float | None = No
     :class:`~geoquad_jax.PositionControl`)."""
     return Maneuver([Segment(0.0, PositionCommand(xd=tuple(x), b1d=tuple(b1d)), PositionControl(heading_tol=heading_tol))],
                     name="hover")
+
+
+def section7_report(traj, maneuver: Maneuver) -> dict:
+    """The figures of a Section 7 run (a :func:`paper_section7` trajectory, time first):
+
+    ``segments``: per segment (a)-(e), the errors at its last sample (|e_x|, |e_v|, Psi,
+    |e_Omega|; in attitude segments e_x, e_v are those of the thrust law); ``altitude_lost_b``:
+    how far x3 rises (altitude -x3 falls) during (b) below its value at the start of (b), the
+    paper's "about 1 meter"; ``x_at_6`` against ``xd_at_6``: where (c) starts; ``min_thrust``:
+    the smallest total thrust f in each attitude segment; ``flags`` and their names; and
+    ``heading_flags``: whether a b1d-parallel-to-b3c flag (eq. 36/52) was raised.
+    """
+    import numpy as np
+
+    from ._types import FLAG_HEADING_DEGENERATE, FLAG_HEADING_NEAR_DEGENERATE, FLAG_NAMES
+
+    from .plots import segment_end_table
+
+    t = np.asarray(traj.t, np.float64)
+    seg = np.asarray(traj.segment)
+    x = np.asarray(traj.state.x, np.float64)
+    f = np.asarray(traj.f, np.float64)
+    rows = segment_end_table(traj, maneuver)
+    for r in rows:
+        i = "abcdefghijklmnopqrstuvwxyz".index(r["segment"])
+        if r["mode"] == "attitude":
+            idx = np.nonzero(seg == i)[0]
+            r["min_thrust"] = float(f[idx].min())
+            r["t_min_thrust"] = float(t[idx[np.argmin(f[idx])]])
+            th = maneuver.segments[i].controller.thrust
+            r["thrust"] = th.kind if th.waypoint is None else f"{th.kind} x_c={list(th.waypoint)}"
+    rep = {"segments": rows}
+    if np.any(seg == 1):
+        ib = np.nonzero(seg == 1)[0]
+        rep["altitude_lost_b"] = float(x[ib, 2].max() - x[ib[0], 2])
+    if len(maneuver.segments) > 2 and np.any(seg == 2):
+        i6 = np.nonzero(seg == 2)[0][0]
+        rep["t_c_start"] = float(t[i6])
+        rep["x_at_c_start"] = x[i6].tolist()
+        rep["xd_at_c_start"] = np.asarray(maneuver.segments[2].command.sample(float(t[i6])).xd, np.float64).tolist()
+    fl = int(np.asarray(traj.flags)[-1])
+    rep["flags"] = fl
+    rep["flag_names"] = [name for bit, name in FLAG_NAMES.items() if fl & bit]
+    rep["heading_flags"] = bool(fl & (FLAG_HEADING_DEGENERATE | FLAG_HEADING_NEAR_DEGENERATE))
+    rep["finite"] = bool(np.all(np.isfinite(x)))
+    return rep

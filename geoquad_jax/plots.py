@@ -6,7 +6,7 @@ import numpy as np
 
 from ._commands import MODE_NAMES, MODE_POSITION, MODE_VELOCITY
 
-__all__ = ["segment_end_table", "plot_maneuver", "format_table"]
+__all__ = ["segment_end_table", "plot_maneuver"]
 
 
 def _np(a):
@@ -16,7 +16,7 @@ def _np(a):
 def segment_end_table(traj, maneuver):
     """Errors at the end of each segment: the last sample before the next segment starts.
 
-    Returns a list of dicts with keys segment, mode, t, ex, ev, Psi, eOmega, flags.
+    Returns a list of dicts with keys segment, mode, t_end, ex, ev, Psi, eOmega, flags.
     """
     seg = _np(traj.segment)
     rows = []
@@ -29,7 +29,7 @@ def segment_end_table(traj, maneuver):
             dict(
                 segment="abcdefghijklmnopqrstuvwxyz"[i] if i < 26 else str(i),
                 mode=MODE_NAMES[s.command.mode],
-                t=float(_np(traj.t)[j]),
+                t_end=float(_np(traj.t)[j]),
                 ex=float(np.linalg.norm(_np(traj.ex)[j])),
                 ev=float(np.linalg.norm(_np(traj.ev)[j])),
                 Psi=float(_np(traj.Psi)[j]),
@@ -38,16 +38,6 @@ def segment_end_table(traj, maneuver):
             )
         )
     return rows
-
-
-def format_table(rows) -> str:
-    head = f"{'seg':>3} {'mode':>9} {'t_end':>7} {'|ex|':>10} {'|ev|':>10} {'Psi':>10} {'|eOmega|':>10}"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(
-            f"{r['segment']:>3} {r['mode']:>9} {r['t']:7.3f} {r['ex']:10.3e} {r['ev']:10.3e} {r['Psi']:10.3e} {r['eOmega']:10.3e}"
-        )
-    return "\n".join(lines)
 
 
 def _commands_along(traj, maneuver):

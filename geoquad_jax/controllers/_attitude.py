@@ -13,13 +13,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _so3
-from .._types import FLAG_ATTITUDE_THRUST_GUARD, AttitudeRef, ControlOutput, Gains, QuadParams, State
+from .._types import FLAG_ATTITUDE_THRUST_GUARD, FLAG_BAD_COMMAND, AttitudeRef, ControlOutput, Gains, QuadParams, State
 from ._common import finite_flag
 
 __all__ = ["AttitudeThrust", "AttitudeControl", "attitude_errors", "attitude_moment", "attitude_control",
            "attitude_thrust", "THRUST_KINDS"]
 
 THRUST_KINDS = ("eq15", "projected", "waypoint", "hover", "constant")
+_RD_TOL = 1e-3  # ||R_d^T R_d - I|| above this: R_d is not a rotation (FLAG_BAD_COMMAND)
+
 #: how a Maneuver fills in a "waypoint" thrust's x_c from its neighbours
 WAYPOINT_RULES = ("next", "previous")
 
@@ -45,16 +47,25 @@ class AttitudeThrust:
         ``"previous"`` (the preceding position segment's x_d at this segment's start).
       * ``"hover"`` — ``f = m g``.
       * ``"constant"`` — ``f = value``.
+
+    ``min_thrust``: if given, f is floored at it (e.g. 0: rotors that cannot push; the
+    laws above can go negative when the body axis points up).
     """
 
     kind: str = "eq15"
     c_min: float = 0.1
     value: float | None = None
     waypoint: tuple | str | None = None
+    min_thrust: float | None = None
 
     def __post_init__(self):
         if self.kind not in THRUST_KINDS:
             raise ValueError(f"AttitudeThrust.kind must be one of {THRUST_KINDS}, got {self.kind!r}")
+        if self.min_thrust is not None:
+            v = float(self.min_thrust)
+            if not math.isfinite(v):
+                raise ValueError(f"AttitudeThrust min_thrust must be finite, got {self.min_thrust}")
+            object.__setattr__(self, "min_thrust", v)
         if not (self.c_min > 0 and self.c_min <= 1):
             raise ValueError(f"AttitudeThrust.c_min must be in (0, 1], got {self.c_min}")
         if self.kind == "constant":
@@ -167,6 +178,11 @@ def attitude_control(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust
     thrust = as_thrust(thrust)
     M, eR, eOmega = attitude_moment(s.R, s.omega, ref.Rd, ref.Omegad, ref.Omegad_dot, p.J, k.kR, k.kOmega)
     f, flags, ex3, ev3 = attitude_thrust(s, ref, p, k, thrust)
+    Rd = jnp.asarray(ref.Rd, s.x.dtype)
+    bad_Rd = ~(_so3.orthogonality_error(Rd) <= _RD_TOL)  # also catches a non-finite R_d
+    flags = flags | jnp.where(bad_Rd, FLAG_BAD_COMMAND, 0).astype(jnp.int32)
+    if thrust.min_thrust is not None:
+        f = jnp.maximum(f, jnp.asarray(thrust.min_thrust, f.dtype))
     z = jnp.zeros((), s.x.dtype)
     if thrust.kind == "waypoint":
         ex, ev = ex3, ev3

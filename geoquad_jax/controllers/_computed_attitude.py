@@ -10,7 +10,7 @@ with ``b3c = -A / ||A||`` and ``b1c = Proj[b1d] = -(b3c x (b3c x b1d)) / ||b3c x
 Given A, b1d and their first two time derivatives **along the closed-loop model flow**
 (the callers compute dA/dt and d2A/dt2 from eq. (3) with the computed thrust and its own
 derivative), the chain rule through the two normalizations and the cross products gives
-dR_c/dt and d2R_c/dt2 exactly (:func:`_unit_jet`; a test holds it equal to Taylor-mode AD,
+dR_c/dt and d2R_c/dt2 exactly (:func:`unit_jet`; a test holds it equal to Taylor-mode AD,
 ``jax.experimental.jet``, of :func:`rc_from_force`), and
 
     Omega_c = (R_c^T dR_c/dt)^vee,     dOmega_c/dt = (R_c^T d2R_c/dt2)^vee          (eq. 22)
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from .. import _so3
 from .._types import FLAG_HEADING_DEGENERATE, FLAG_HEADING_NEAR_DEGENERATE, FLAG_THRUST_DEGENERATE, HEADING_WARN_SIN
 
-__all__ = ["computed_attitude", "rc_from_force", "rc_jet"]
+__all__ = ["computed_attitude", "rc_from_force", "rc_jet", "unit_jet"]
 
 
 def _tol(dtype):
@@ -50,7 +50,7 @@ def _nz(n):
     return jnp.where(n > 0, n, 1.0)
 
 
-def _unit_jet(a, a1, a2):
+def unit_jet(a, a1, a2):
     """u = a/||a|| and its first two time derivatives, given a, a', a''.
 
     n = ||a||, n' = u.a', u' = (a' - u n')/n, n'' = u'.a' + u.a'', u'' = (a'' - 2 u' n' - u n'')/n.
@@ -72,9 +72,9 @@ def _cross_jet(a, a1, a2, b, b1, b2):
 
 def rc_jet(A, A_dot, A_ddot, b1d, b1d_dot, b1d_ddot):
     """``R_c`` of :func:`rc_from_force` with its first two time derivatives (chain rule)."""
-    b3, b3_1, b3_2 = _unit_jet(-A, -A_dot, -A_ddot)  # eq. (23)
+    b3, b3_1, b3_2 = unit_jet(-A, -A_dot, -A_ddot)  # eq. (23)
     C, C1, C2 = _cross_jet(b3, b3_1, b3_2, b1d, b1d_dot, b1d_ddot)
-    b2, b2_1, b2_2 = _unit_jet(C, C1, C2)  # b2c = b3c x b1c = (b3c x b1d)/||b3c x b1d||
+    b2, b2_1, b2_2 = unit_jet(C, C1, C2)  # b2c = b3c x b1c = (b3c x b1d)/||b3c x b1d||
     b1, b1_1, b1_2 = _cross_jet(b2, b2_1, b2_2, b3, b3_1, b3_2)  # b1c = b2c x b3c, eq. (36)
     stack = lambda u, v, w: jnp.stack([u, v, w], axis=1)  # noqa: E731
     return stack(b1, b2, b3), stack(b1_1, b2_1, b3_1), stack(b1_2, b2_2, b3_2)

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 
 from .. import _so3
-from .._types import ControlOutput, Gains, PositionRef, QuadParams, State, VelocityRef
+from .._types import FLAG_BAD_COMMAND, ControlOutput, Gains, PositionRef, QuadParams, State, VelocityRef
 from ._attitude import attitude_moment
 from ._common import e3, finite_flag
-from ._computed_attitude import computed_attitude
+from ._computed_attitude import computed_attitude, unit_jet
 
 __all__ = ["position_control", "velocity_control", "translational_control", "PositionControl", "VelocityControl",
            "FEEDFORWARD_KINDS"]
@@ -55,6 +55,10 @@ def translational_control(s: State, p: QuadParams, k: Gains, ex, ev, a_d, a_d1, 
     dtype = s.x.dtype
     E3 = e3(dtype)
     m, g = p.m, p.g
+    # b1d enters eq. (36) only through its direction: normalize it (with its derivatives), so a
+    # huge or tiny b1d is handled like a unit one; a non-finite b1d is a bad command (flagged).
+    bad_b1d = ~(jnp.all(jnp.isfinite(b1d)) & jnp.all(jnp.isfinite(b1d_dot)) & jnp.all(jnp.isfinite(b1d_ddot)))
+    b1d, b1d_dot, b1d_ddot = unit_jet(b1d, b1d_dot, b1d_ddot)
     A = ((-k.kx * ex - k.kv * ev) if track_position else (-k.kv * ev)) - m * g * E3 + m * a_d  # (23) / (42)
     b3 = _so3.mv(s.R, E3)  # R e3
     f = -_so3.dot(A, b3)  # (19) / (38)
@@ -73,6 +77,7 @@ def translational_control(s: State, p: QuadParams, k: Gains, ex, ev, a_d, a_d1, 
     else:
         jets = None
     Rc, Omegac, Omegac_dot, flags = computed_attitude(A, b1d, s.R, m * g, heading_tol, jets=jets)
+    flags = flags | jnp.where(bad_b1d, FLAG_BAD_COMMAND, 0).astype(jnp.int32)
     M, eR, eOmega = attitude_moment(s.R, s.omega, Rc, Omegac, Omegac_dot, p.J, k.kR, k.kOmega)  # (20)-(21) / (39)-(40)
     out = ControlOutput(
         f=f,
