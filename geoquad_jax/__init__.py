@@ -12,7 +12,11 @@ from ._simulate import Trajectory, simulate
 from ._step import closed_loop, make_step
 from ._types import (
     FLAG_ATTITUDE_THRUST_GUARD,
+    FLAG_BAD_COMMAND,
+    FLAG_BAD_GAINS,
     FLAG_BAD_INITIAL_R,
+    FLAG_MOTOR_SATURATED,
+    FLAG_R_NOT_ROTATION,
     FLAG_BAD_PARAMS,
     FLAG_HEADING_DEGENERATE,
     FLAG_HEADING_NEAR_DEGENERATE,
@@ -73,7 +77,11 @@ __all__ = [
     "Batch",
     "SoAFallbackWarning",
     "FLAG_ATTITUDE_THRUST_GUARD",
+    "FLAG_BAD_COMMAND",
+    "FLAG_BAD_GAINS",
     "FLAG_BAD_INITIAL_R",
+    "FLAG_MOTOR_SATURATED",
+    "FLAG_R_NOT_ROTATION",
     "FLAG_BAD_PARAMS",
     "FLAG_HEADING_DEGENERATE",
     "FLAG_HEADING_NEAR_DEGENERATE",

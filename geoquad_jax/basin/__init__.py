@@ -1,4 +1,4 @@
-"""Basin-of-attraction studies (issue 3): sampling, the compiled summary rollout,
+"""Basin-of-attraction studies: sampling, the per-sample summary of the rollout,
 classification, certified regions (Props. 1, 3, 4, 6, 7), a chunked resumable sharded
 runner, figures and the ``geoquad basin`` command.
 
@@ -11,7 +11,7 @@ Quick start::
     basin.plot_study(res, "basin_out")                   # PNG figures
 """
 
-from ._analysis import binned_fraction, summarize, summary_table, weighted_fraction, wilson_interval
+from ._analysis import binned_fraction, summarize, summary_table, weighted_fraction, wilson_interval  # noqa: F401
 from ..certificates import REGIONS, certified_regions, prop1_omega_bound
 from ._runner import DEFAULT_CHUNK, DEFAULT_MICRO, StudyResult, compile_chunk, load_study, run_study, sample_trajectories
 from ._sampling import InitialConditions, haar_angle_cdf, sample_initial_conditions, sample_one, uniform_direction
@@ -24,8 +24,9 @@ from ._study import (
     NONFINITE,
     NOT_CONVERGED,
     BasinConfig,
+    SampleSummary,
     StepErrors,
-    Summary,
+    basin_summary,
     classify,
     default_command,
     make_sample_fn,
@@ -42,37 +43,25 @@ def plot_study(result, out_dir, **kw):
     return _plot(result, out_dir, **kw)
 
 
-__all__ = [
+__all__ = [  # what users need; the pieces below stay importable for tests and extensions
     "BasinConfig",
     "StudyResult",
     "run_study",
     "load_study",
-    "compile_chunk",
-    "DEFAULT_CHUNK",
-    "DEFAULT_MICRO",
+    "plot_study",
     "sample_trajectories",
     "sample_initial_conditions",
-    "sample_one",
     "InitialConditions",
-    "haar_angle_cdf",
-    "uniform_direction",
     "classify",
-    "summarize_errors",
-    "summary_init",
-    "summary_update",
     "make_sample_fn",
-    "Summary",
-    "StepErrors",
-    "default_command",
+    "basin_summary",
     "certified_regions",
     "prop1_omega_bound",
     "REGIONS",
     "summarize",
     "summary_table",
     "wilson_interval",
-    "weighted_fraction",
-    "binned_fraction",
-    "plot_study",
+    "DEFAULT_CHUNK",
     "MODES",
     "CLASS_NAMES",
     "CONVERGED",

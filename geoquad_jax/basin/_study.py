@@ -47,7 +47,7 @@ __all__ = [
     "NONFINITE",
     "CLASS_NAMES",
     "BAD_SET_TOL",
-    "Summary",
+    "SampleSummary",
     "StepErrors",
     "summary_init",
     "summary_update",
@@ -345,7 +345,7 @@ class StepErrors:
 
 
 @_pytree
-class Summary:
+class SampleSummary:
     """Per-sample summary carried through the scan (see the module docstring)."""
 
     last_bad: Any
@@ -363,9 +363,9 @@ class Summary:
         return self.diverged | self.nonfinite
 
 
-def summary_init(dtype) -> Summary:
+def summary_init(dtype) -> SampleSummary:
     z = jnp.zeros((), dtype)
-    return Summary(
+    return SampleSummary(
         last_bad=jnp.asarray(-1, jnp.int32),
         max_psi=z,
         max_eomega=z,
@@ -378,7 +378,7 @@ def summary_init(dtype) -> Summary:
     )
 
 
-def summary_update(s: Summary, e: StepErrors, n, tol, div, tracks) -> Summary:
+def summary_update(s: SampleSummary, e: StepErrors, n, tol, div, tracks) -> SampleSummary:
     """Fold the errors at step ``n`` into the summary.
 
     tol = (psi_tol, omega_tol, x_tol, v_tol);  div = (omega_div, x_div, v_div);
@@ -404,7 +404,7 @@ def summary_update(s: Summary, e: StepErrors, n, tol, div, tracks) -> Summary:
     div_now = ok & blow
     upd = lambda old, new: jnp.where(ok, jnp.maximum(old, new), old)  # noqa: E731
     n = jnp.asarray(n, jnp.int32)
-    return Summary(
+    return SampleSummary(
         last_bad=jnp.where(active & (above | ~fin), n, s.last_bad),
         max_psi=upd(s.max_psi, e.psi),
         max_eomega=upd(s.max_eomega, e.eomega),
@@ -421,7 +421,7 @@ def _tol(cfg):
     return (cfg.psi_tol, cfg.omega_tol, cfg.x_tol, cfg.v_tol), (cfg.omega_div, cfg.x_div, cfg.v_div)
 
 
-def summarize_errors(errors: StepErrors, config: BasinConfig) -> Summary:
+def summarize_errors(errors: StepErrors, config: BasinConfig) -> SampleSummary:
     """Run the study's summary over a given error sequence (leading axis = time sample
     n = 0..n_steps; a hand-made trajectory).  The same update the study scans."""
     tol, div = _tol(config)
@@ -436,7 +436,7 @@ def summarize_errors(errors: StepErrors, config: BasinConfig) -> Summary:
     return s
 
 
-def classify(summary: dict | Summary, n_final: int, dt: float | None = None):
+def classify(summary: dict | SampleSummary, n_final: int, dt: float | None = None):
     """Class per sample from its summary: CONVERGED (0), NOT_CONVERGED (1), DIVERGED (2),
     NONFINITE (3); non-finite takes precedence over diverged over the rest.
 
@@ -469,7 +469,7 @@ def _errors(out, s, finite) -> StepErrors:
 
 
 def basin_summary(config: BasinConfig):
-    """The study's per-sample summary as a rollout :class:`~geoquad_jax.Summary`: the
+    """The study's per-sample summary as a rollout :class:`~geoquad_jax.SampleSummary`: the
     update of :func:`summary_update` at every sample, ``stop`` on divergence (the frozen
     sample keeps its last state), and the final sample folded in by ``finalize``, which
     returns ``(summary, errors at t_final)``."""
