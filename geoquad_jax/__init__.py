@@ -2,6 +2,7 @@
 
 from . import _so3 as so3
 from . import basin, certificates, maneuvers
+from . import falsify
 from ._batch import BatchFinal, simulate_batch
 from ._commands import MODE_NAMES, AttitudeCommand, Constant, PositionCommand, VelocityCommand, taylor
 from ._rollout import Batch, SoAFallbackWarning, StepInfo, Summary, rollout
@@ -49,6 +50,7 @@ __all__ = [
     "so3",
     "basin",
     "certificates",
+    "falsify",
     "maneuvers",
     "MODE_NAMES",
     "AttitudeCommand",

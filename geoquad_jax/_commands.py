@@ -20,6 +20,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental.jet import jet
 
 from . import _so3
@@ -71,7 +72,7 @@ class Constant:
     """A constant command value (hashable by value, so equal commands share a compilation)."""
 
     def __init__(self, value):
-        a = jnp.asarray(value, float)
+        a = np.asarray(value, dtype=np.float64)  # numpy: works under an enclosing jit trace too
         self.shape = tuple(a.shape)
         self.value = tuple(float(v) for v in a.reshape(-1).tolist())
 

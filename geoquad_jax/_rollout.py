@@ -131,7 +131,7 @@ def batched(fun, in_batched, layout: str = "soa", min_fanout: int = 2):
     vm = jax.vmap(fun, in_axes=tuple(-1 if b else None for b in in_batched), out_axes=-1)
     if layout == "vmap":
         return vm
-    from ._soa_legacy import Unsupported, soa_batch
+    from ._soa import Unsupported, soa_batch
 
     soa = soa_batch(fun, tuple(in_batched), min_fanout=min_fanout)
 

@@ -56,14 +56,16 @@ does not define is left out of the table at import time.
 Policy for everything else
 --------------------------
 An equation with batched operands whose primitive has no rule (``while``, ``scan``,
-``sort``, ``cumsum``, gathers, ``dynamic_slice``, ...), a ``cond`` with a batched index,
-or a custom-derivative call whose rule cannot be preserved (a rule that closes over a
-traced value, differentiation with respect to a value the custom function closes over)
-raises :class:`Unsupported` (a ``NotImplementedError``) at trace time, naming the
-primitive and the offending equation.  Nothing is ever silently inlined or dropped;
-callers such as ``simulate_batch`` catch ``Unsupported`` and fall back to ``jax.vmap``.
-:func:`is_soa_compatible` reports, without running anything, whether a function
-transforms.
+``sort``, ``cumsum``, ``argmax``, gathers, ``dynamic_slice``, ...), a ``cond`` with a
+batched index, or a custom-derivative call whose rule cannot be re-emitted (a rule that
+closes over a value computed inside the function) raises :class:`Unsupported` (a
+``NotImplementedError``) at trace time, with a message naming the primitive and the
+offending equation; differentiating with respect to a value that a custom-derivative
+function closes over (which its rule does not define) raises it when differentiating.
+A derivative rule is never silently dropped.  Equations without batched operands, of any
+primitive, are bound unchanged (rules included).  Callers such as ``simulate_batch``
+catch ``Unsupported`` and fall back to ``jax.vmap``; :func:`is_soa_compatible` reports,
+by tracing only, whether a function transforms.
 """
 
 from __future__ import annotations
@@ -126,8 +128,11 @@ def _unsupported(eqn, why: str) -> Unsupported:
 
 
 class _Ctx:
-    def __init__(self, batch: int):
+    def __init__(self, batch: int, consts=()):
         self.B = batch
+        # tracers of enclosing transformations that the function closes over (kept alive)
+        self._live = [c for c in consts if isinstance(c, jax.core.Tracer)]
+        self.live = {id(c) for c in self._live}
 
     def full(self, e):
         """An element as a ``(B,)`` array."""
@@ -227,14 +232,23 @@ def _instantiate(t):
     return t
 
 
-def _check_consts(eqn, consts, what):
-    if any(isinstance(c, jax.core.Tracer) for c in consts):
-        raise _unsupported(
-            eqn,
-            f"its {what} closes over a traced value, which cannot be preserved once the "
-            "function is staged out (pass the value as an explicit argument, e.g. via "
-            "jax.closure_convert)",
-        )
+def _leak_error(eqn, what, cause) -> Unsupported:
+    return _unsupported(
+        eqn,
+        f"its {what} closes over a traced value computed inside the transformed function "
+        f"({type(cause).__name__}), which cannot be preserved once the function is staged out; "
+        "pass the value as an explicit argument (e.g. with jax.closure_convert)",
+    )
+
+
+def _check_consts(ctx, eqn, consts, what):
+    """Fail at trace time if a rule closes over a tracer of the finished single-vehicle trace
+    (a value computed inside the transformed function).  Tracers of an enclosing, still
+    active transformation (``soa_vmap`` called under ``jit``, say) are constants of that
+    trace too, and are fine."""
+    for c in consts:
+        if isinstance(c, jax.core.Tracer) and id(c) not in ctx.live:
+            raise _leak_error(eqn, what, c)
 
 
 # ----------------------------------------------------------------------------------------
@@ -494,8 +508,8 @@ def _custom_jvp_rule(ctx, eqn, ins):
             try:
                 jaxpr, consts, out_zeros = thunk.call_wrapped(*mask)
             except jax.errors.UnexpectedTracerError as err:
-                raise _unsupported(eqn, f"its jvp rule uses a traced value from outside ({err})") from err
-            _check_consts(eqn, consts, "jvp rule")
+                raise _leak_error(eqn, "jvp rule", err) from err
+            _check_consts(ctx, eqn, consts, "jvp rule")
             cache[mask] = (jaxpr, consts, list(out_zeros))
         return cache[mask]
 
@@ -578,8 +592,8 @@ def _custom_vjp_rule(ctx, eqn, ins):
             try:
                 jaxpr, consts = fwd_thunk.call_wrapped(*nonzeros)
             except jax.errors.UnexpectedTracerError as err:
-                raise _unsupported(eqn, f"its fwd rule uses a traced value from outside ({err})") from err
-            _check_consts(eqn, consts, "fwd rule")
+                raise _leak_error(eqn, "fwd rule", err) from err
+            _check_consts(ctx, eqn, consts, "fwd rule")
             _, res_tree, input_fwds = out_trees()
             input_fwds = list(input_fwds)
             n_pruned = res_tree.num_leaves - sum(i is not None for i in input_fwds)
@@ -587,8 +601,6 @@ def _custom_vjp_rule(ctx, eqn, ins):
             res_avals = tuple(next(pruned) if i is None else in_avals[i] for i in input_fwds)
             fwd_cache[nonzeros] = (jaxpr, consts, n_pruned, input_fwds, res_avals)
         return fwd_cache[nonzeros]
-
-    fwd_jaxpr((True,) * n_arg)  # fail now, at trace time, if the rule cannot be preserved
 
     def bwd_jaxpr(res_avals, ct_zero):
         key = (res_avals, ct_zero)
@@ -619,8 +631,16 @@ def _custom_vjp_rule(ctx, eqn, ins):
             specs = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in res_avals]
             specs += [jax.ShapeDtypeStruct(av.shape, av.dtype) for av, z in zip(out_avals, ct_zero)
                       if not (z or _tangent_dtype(av.dtype) == _FLOAT0)]
-            bwd_cache[key] = (jax.make_jaxpr(one)(*specs), tuple(in_zero))
+            try:
+                closed_bwd = jax.make_jaxpr(one)(*specs)
+            except jax.errors.UnexpectedTracerError as err:
+                raise _leak_error(eqn, "bwd rule", err) from err
+            _check_consts(ctx, eqn, closed_bwd.consts, "bwd rule")
+            bwd_cache[key] = (closed_bwd, tuple(in_zero))
         return bwd_cache[key]
+
+    # fail now, at trace time, if the rules cannot be preserved
+    bwd_jaxpr(fwd_jaxpr((True,) * n_arg)[4], (False,) * len(out_avals))
 
     def primal(*fl):
         outs = _eval(ctx, closed.jaxpr, closed.consts, _unflatten_vals(tree, list(fl)))
@@ -800,16 +820,12 @@ def soa_vmap(fun, in_batched):
     def wrapped(*args):
         if len(args) != len(in_batched):
             raise TypeError(f"expected {len(in_batched)} arguments, got {len(args)}")
-        ctx = _Ctx(_batch_size(args, in_batched))
-        singles = []
-        for a, b in zip(args, in_batched):
-            if b:
-                singles.append(
-                    jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x)[:-1], jnp.result_type(x)), a)
-                )
-            else:
-                singles.append(jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), a))
+        batch = _batch_size(args, in_batched)
+        single = lambda x: jax.ShapeDtypeStruct(jnp.shape(x)[:-1], jnp.result_type(x))  # noqa: E731
+        shared = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
+        singles = [jax.tree_util.tree_map(single if b else shared, a) for a, b in zip(args, in_batched)]
         closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*singles)
+        ctx = _Ctx(batch, closed.consts)
         flat_in = []
         for a, b in zip(args, in_batched):
             for leaf in jax.tree_util.tree_leaves(a):

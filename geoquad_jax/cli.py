@@ -42,6 +42,7 @@ SUBCOMMANDS = [
     ("basin", "geoquad_jax.basin._cli"),
     ("certify", "geoquad_jax._cli_certify"),
     ("tune", "geoquad_tuning.cli"),
+    ("falsify", "geoquad_jax._cli_falsify"),
 ]
 
 DEBUG_ENV = "GEOQUAD_DEBUG"

@@ -244,8 +244,40 @@ MODE_CASES = {
 }
 
 
+# flags under which the attitude error dynamics are no longer the exact J eOmega' = -kR eR - kOmega eOmega
+# (a fallback R_c, a guarded thrust) or the integration is not trusted (near-degenerate heading: Omega_c
+# ~ 1/sin is large; R drifting off SO(3); non-finite)
+_NOT_EXACT = (gq.FLAG_THRUST_DEGENERATE | gq.FLAG_HEADING_DEGENERATE | gq.FLAG_ATTITUDE_THRUST_GUARD
+              | gq.FLAG_HEADING_NEAR_DEGENERATE | gq.FLAG_NONFINITE | gq.FLAG_R_NOT_ROTATION)
+_CERTIFIED = {"attitude": "prop1", "position": "prop3|prop4", "velocity": "prop6|prop7"}
+Z999 = 3.29  # two-sided 99.9 % normal quantile
+
+
+def _prop1_probability(omega_max, kR, lam):
+    """P(Prop. 1's region) under the attitude study's default sampling (R_d = I, Omega_d = 0):
+    theta Haar, density (1 - cos theta)/pi, Psi(0) = 1 - cos theta, ||eOmega(0)|| = ||Omega(0)||
+    uniform on [0, omega_max]; the region is ||Omega||^2 < (2 kR / lam) (2 - Psi) = c (1 + cos theta)."""
+    th = np.linspace(0.0, np.pi, 200_001)
+    c = 2 * kR / lam
+    integrand = (1 - np.cos(th)) / np.pi * np.minimum(1.0, np.sqrt(c * (1 + np.cos(th))) / omega_max)
+    return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(th)))
+
+
 @pytest.mark.parametrize("mode", list(MODE_CASES))
 def test_certified_samples_converge(mode):
+    """What holds for any seed and sample count:
+
+    * deterministic, per sample (the proof of Prop. 1, and the attitude part of Props. 3/4, 6/7):
+      V = eOmega.J eOmega / 2 + kR Psi never increases, so max_t Psi <= V(0)/kR <= Psi(0) +
+      lam_max ||eOmega(0)||^2 / (2 kR) for every sample whose R_c stays exact and well-conditioned;
+      in attitude mode a certified sample (V(0) < 2 kR) can therefore never diverge;
+    * statistical, with Wilson intervals at 99.9 %: the certified samples that converge within
+      t_final are consistent with a rate >= 95 % (the propositions promise convergence, t_final
+      bounds the time we wait); in attitude mode the certified fraction matches the region's
+      probability computed here by quadrature.
+    """
+    from geoquad_jax.basin import wilson_interval
+
     cfg = basin.BasinConfig(mode=mode, seed=11, **MODE_CASES[mode])
     chunk = 32 if mode == "attitude" else cfg.n_samples
     res = basin.run_study(cfg, None, chunk_size=chunk, progress=False)
@@ -254,11 +286,34 @@ def test_certified_samples_converge(mode):
     np.testing.assert_array_equal(d["index"], np.arange(cfg.n_samples))
     s = res.summary()
     regions = res.regions()
+    conv = d["cls"] == basin.CONVERGED
     for name, inside in regions.items():
+        assert s["regions"][name]["certified"] == int(inside.sum())
+        assert s["regions"][name]["certified_converged"] == int((inside & conv).sum())
+    # the Lyapunov bound, sample by sample
+    kR = float(np.min(np.asarray(cfg.kR)))
+    bound = d["psi0"] + cfg.lam_max * d["eomega0"].astype(np.float64) ** 2 / (2 * kR)
+    exact = ((d["flags"] & _NOT_EXACT) == 0) & np.isin(d["cls"], [basin.CONVERGED, basin.NOT_CONVERGED])
+    assert exact.mean() > 0.8, exact.mean()  # the check covers most samples
+    slack = bound - d["max_psi"]
+    assert np.all(slack[exact] > -1e-4), (d["index"][exact][slack[exact] <= -1e-4], slack[exact].min())
+    cert = regions[_CERTIFIED[mode]]
+    if mode == "attitude":
+        assert np.all(d["max_psi"][cert] < 2.0)
+        assert not np.isin(d["cls"][cert], [basin.DIVERGED, basin.NONFINITE]).any()
+        p_region = _prop1_probability(cfg.omega_max, kR, cfg.lam_max)
+        lo, hi = wilson_interval(cert.mean(), cert.size, z=3.89)  # 1e-4 two-sided
+        assert lo <= p_region <= hi, (p_region, cert.mean(), lo, hi)
+    # enough certified samples for the rate statement to have power (~60 % of the samples are
+    # certified: fewer than 30 of 128 would be ~8 standard deviations out)
+    n_cert, k_conv = int(cert.sum()), int((cert & conv).sum())
+    assert n_cert >= 30, n_cert
+    _, hi = wilson_interval(k_conv / n_cert, n_cert, z=Z999)
+    assert hi >= 0.95, (k_conv, n_cert, hi)
+    for name, inside in regions.items():
+        # the smallest region (Psi(0) < psi1, Props. 3 / 6) holds ~12 % of the samples (Wilson 99.9 %
+        # lower bound ~6 %): P(empty at 128 samples) < (1 - 0.06)^128 < 4e-4
         assert inside.sum() > 0, name
-        failing = d["index"][inside & (d["cls"] != basin.CONVERGED)]
-        assert failing.size == 0, f"{mode}: certified by {name} but not converged: {failing.tolist()}"
-        assert s["regions"][name]["certified_converged"] == int(inside.sum())
     # Psi(0), eOmega(0) are the controller's at t = 0 on the initial state
     i = 5
     ic = basin.sample_initial_conditions(cfg, [i])
@@ -417,8 +472,11 @@ def test_cli_and_figures(reference, tmp_path, capsys):
     assert "resume" in capsys.readouterr().err
     assert cli.main(argv + ["--resume", "--no-plots"]) == 0
     # a bad option value: a clear message, exit code 2, nothing computed
-    assert cli.main(["basin", "--samples", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
-    assert "n_samples must be a positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as ei:  # argparse's type check: usage + one line, exit code 2
+        cli.main(["basin", "--samples", "0", "--out", str(tmp_path / "bad"), "--no-progress"])
+    assert ei.value.code == 2
+    assert "must be a positive integer" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "bad")
 
 
 def test_bad_config_errors():
@@ -547,7 +605,7 @@ def test_struct_of_arrays_study_equals_vmap_of_single_sample(small_cfg):
     p, k = _study.cast_params(cfg)
     idx = jnp.arange(16, dtype=jnp.int32)
     soa = jax.jit(_study.make_chunk_fn(cfg, layout="soa"))(idx, p, k)
-    ref = jax.jit(jax.vmap(_study.make_sample_fn(cfg), in_axes=(0, None, None)))(idx, p, k)
+    ref = jax.jit(jax.vmap(_study.make_sample_fn(cfg), in_axes=(0, None, None), out_axes=-1))(idx, p, k)
     assert sorted(soa) == sorted(ref)
     for name, want in ref.items():
         got, want = np.asarray(soa[name]), np.asarray(want)

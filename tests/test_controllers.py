@@ -33,6 +33,33 @@ def test_position_hover_equilibrium():
     assert int(out.flags) == 0
 
 
+def np_hat(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def np_vee(S):
+    """vee of the skew part of S (exact for a skew-symmetric S)."""
+    A = 0.5 * (S - S.T)
+    return np.array([A[2, 1], A[0, 2], A[1, 0]])
+
+
+def np_rc(A, b1d):
+    """R_c of eqs. (22)-(23), (36): b3c = -A/||A||, b1c = -(b3c x (b3c x b1d))/||b3c x b1d||."""
+    b3c = -A / np.linalg.norm(A)
+    b1c = -np.cross(b3c, np.cross(b3c, b1d))
+    b1c /= np.linalg.norm(np.cross(b3c, b1d))
+    return np.stack([b1c, np.cross(b3c, b1c), b3c], axis=1)
+
+
+def np_moment(R, Om, Rc, Oc, Ocd, kR=8.81, kO=2.54):
+    """eR, eOmega and M of eqs. (8)-(9), (11) (= (20)-(21) with R_c), float64 numpy."""
+    D = Rc.T @ R - R.T @ Rc  # skew-symmetric
+    eR = 0.5 * np.array([D[2, 1], D[0, 2], D[1, 0]])  # eq. (8): (Rd^T R - R^T Rd)^vee / 2
+    eO = Om - R.T @ Rc @ Oc  # eq. (9)
+    M = -kR * eR - kO * eO + np.cross(Om, J @ Om) - J @ (np_hat(Om) @ R.T @ Rc @ Oc - R.T @ Rc @ Ocd)  # eq. (11)
+    return eR, eO, M
+
+
 def test_position_control_hand_derivation():
     # at rest at x = (1, 0, 0), R = I: A = -kx ex - m g e3 (eq. 23)
     s = gq.State.hover(x=(1.0, 0.0, 0.0))
@@ -41,21 +68,26 @@ def test_position_control_hand_derivation():
     A = -kx * np.array([1.0, 0, 0]) - m * g * E3
     b3c = -A / np.linalg.norm(A)
     np.testing.assert_allclose(out.f, -A @ E3, rtol=1e-12)  # eq. (19) with R e3 = e3
+    np.testing.assert_allclose(out.f, m * g, rtol=1e-12)
     np.testing.assert_allclose(out.Rc[:, 2], b3c, atol=1e-12)
     b1c = -np.cross(b3c, np.cross(b3c, [1.0, 0, 0]))
     b1c /= np.linalg.norm(b1c)  # eq. (36)
     np.testing.assert_allclose(out.Rc[:, 0], b1c, atol=1e-12)
     np.testing.assert_allclose(out.Rc[:, 1], np.cross(b3c, b1c), atol=1e-12)
-    Rc = np.asarray(out.Rc)
-    D = Rc.T - Rc  # eq. (21) with R = I: eR = (Rc^T - Rc)^vee / 2
-    np.testing.assert_allclose(out.eR, 0.5 * np.array([D[2, 1], D[0, 2], D[1, 0]]), atol=1e-12)
-    # at rest, A' = -kv v' with v' = g e3 - f/m e3 = (kx ex . e3 ...) -> purely vertical here: v' = 0
-    # since f = m g; so A' = 0 and Omega_c = 0, but A'' = -kv * (-(f' e3)/m) with f' = 0 -> 0.
-    np.testing.assert_allclose(out.Omegac, 0.0, atol=1e-10)
-    # the moment (20) with Omega = 0, Omega_c = 0: M = -kR eR - J(0 - Rc... ) Omegac_dot terms
-    Ocd = np.asarray(out.Omegac_dot)
-    M = -8.81 * np.asarray(out.eR) + J @ (Rc @ Ocd)
-    np.testing.assert_allclose(out.M, M, atol=1e-10)
+    Rc = np_rc(A, np.array([1.0, 0, 0]))
+    np.testing.assert_allclose(out.Rc, Rc, atol=1e-12)
+    # along the flow: f = m g (above) and R e3 = e3 give v' = g e3 - f/m e3 = 0, so A' = -kx v - kv v'
+    # = 0; with Omega = 0, R' e3 = 0 and f' = 0, so v'' = 0 and A'' = 0: Omega_c = dOmega_c/dt = 0.
+    np.testing.assert_allclose(out.Omegac, 0.0, atol=1e-12)
+    np.testing.assert_allclose(out.Omegac_dot, 0.0, atol=1e-12)
+    # eR, eOmega and M from eqs. (8), (9), (11) in numpy, with R = I, Omega = 0 and that Omega_c
+    eR, eO, M = np_moment(np.eye(3), np.zeros(3), Rc, np.zeros(3), np.zeros(3))
+    assert np.linalg.norm(eR) > 0.1  # the vehicle must tilt toward x_d: a non-trivial moment
+    np.testing.assert_allclose(out.eR, eR, atol=1e-12)
+    np.testing.assert_allclose(out.eOmega, eO, atol=1e-12)
+    np.testing.assert_allclose(out.M, M, atol=1e-12)
+    np.testing.assert_allclose(out.M, -8.81 * eR, atol=1e-12)
+    np.testing.assert_allclose(out.Psi, 0.5 * np.trace(np.eye(3) - Rc.T), atol=1e-12)  # eq. (6)
 
 
 def test_attitude_control_hand_derivation():
@@ -100,6 +132,128 @@ def test_velocity_control_hand_derivation():
     np.testing.assert_allclose(out.f, -A @ E3, rtol=1e-12)  # eq. (38)
     np.testing.assert_allclose(out.Rc[:, 2], -A / np.linalg.norm(A), atol=1e-12)
     np.testing.assert_allclose(out.ev, -np.asarray(vd), atol=1e-12)
+    Rc = np_rc(A, np.array([1.0, 0, 0]))  # eqs. (41)-(42), (52)
+    np.testing.assert_allclose(out.Rc, Rc, atol=1e-12)
+    # along the flow: f = m g and R e3 = e3 give v' = 0, so A' = -kv v' + m vd'' = 0; Omega = 0 gives
+    # f' = 0, v'' = 0 and A'' = 0: Omega_c = dOmega_c/dt = 0, and the moment (39) is -kR eR
+    np.testing.assert_allclose(out.Omegac, 0.0, atol=1e-12)
+    np.testing.assert_allclose(out.Omegac_dot, 0.0, atol=1e-12)
+    eR, eO, M = np_moment(np.eye(3), np.zeros(3), Rc, np.zeros(3), np.zeros(3))
+    assert np.linalg.norm(eR) > 0.1
+    np.testing.assert_allclose(out.eR, eR, atol=1e-12)
+    np.testing.assert_allclose(out.eOmega, eO, atol=1e-12)
+    np.testing.assert_allclose(out.M, M, atol=1e-12)
+    np.testing.assert_allclose(out.M, -8.81 * eR, atol=1e-12)
+
+
+# ---- a generic state, everything in numpy: R_c, Omega_c, dOmega_c/dt by finite differences along the
+# ---- closed-loop flow, then eR, eOmega, M of eqs. (8)-(9), (11)
+
+def _np_trig(w, t, k, phase=0.0):
+    """k-th derivative of (cos(w t), sin(w t))."""
+    a = w * t + k * np.pi / 2
+    return w**k * np.cos(a + phase), w**k * np.sin(a + phase)
+
+
+def np_circle(t, k):  # x_d = (cos 1.5t, sin 1.5t, -0.3t) and its k-th derivative
+    c, s_ = _np_trig(1.5, t, k)
+    return np.array([c, s_, -0.3 * t if k == 0 else (-0.3 if k == 1 else 0.0)])
+
+
+def np_b1d(t, k):  # b1d = (cos 0.4t, sin 0.4t, 0)
+    c, s_ = _np_trig(0.4, t, k)
+    return np.array([c, s_, 0.0])
+
+
+def np_vd(t, k):  # v_d = (1 + 0.5t, 0.2 sin 2 pi t, -0.1)
+    _, s_ = _np_trig(2 * np.pi, t, k)
+    return np.array([1 + 0.5 * t if k == 0 else (0.5 if k == 1 else 0.0), 0.2 * s_, -0.1 if k == 0 else 0.0])
+
+
+def np_force(mode, x, v, t):
+    """A of eq. (23) (position) or (42) (velocity), gains of Section 7."""
+    kx, kv = 16 * m, 5.6 * m
+    if mode == "position":
+        return -kx * (x - np_circle(t, 0)) - kv * (v - np_circle(t, 1)) - m * g * E3 + m * np_circle(t, 2)
+    return -kv * (v - np_vd(t, 0)) - m * g * E3 + m * np_vd(t, 1)
+
+
+def np_rodrigues(w):
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    W = np_hat(w)
+    return np.eye(3) + np.sin(th) / th * W + (1 - np.cos(th)) / th**2 * W @ W
+
+
+def np_flow_rc(mode, x0, v0, R0, Om, t0, dts, sub=40):
+    """R_c at t0 + d for each d in dts, along the model flow x' = v, v' = g e3 - f/m R e3 with f of
+    (19) / (38), R' = R hat(Omega) with Omega held (R_c and its first two derivatives depend on Omega,
+    not on dOmega/dt), integrated by RK4 in numpy."""
+    def R_at(tau):
+        return R0 @ np_rodrigues(Om * tau)
+
+    def rhs(tau, y):
+        x, v = y[:3], y[3:]
+        R = R_at(tau)
+        A = np_force(mode, x, v, t0 + tau)
+        f = -A @ (R @ E3)
+        return np.concatenate([v, g * E3 - f / m * (R @ E3)])
+
+    out = []
+    for d in dts:
+        y = np.concatenate([x0, v0])
+        h = d / sub
+        for i in range(sub if d != 0 else 0):
+            tau = i * h
+            k1 = rhs(tau, y)
+            k2 = rhs(tau + h / 2, y + h / 2 * k1)
+            k3 = rhs(tau + h / 2, y + h / 2 * k2)
+            k4 = rhs(tau + h, y + h * k3)
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out.append(np_rc(np_force(mode, y[:3], y[3:], t0 + d), np_b1d(t0 + d, 0)))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["position", "velocity"])
+def test_moment_at_a_generic_state_independent_numpy(mode):
+    x0, v0 = np.array([0.3, -0.2, 0.1]), np.array([0.5, 0.0, -0.3])
+    Om = np.array([0.5, -1.0, 0.3])
+    R0 = np_rodrigues(np.array([0.6, -0.4, 0.9]))
+    t0, h = 0.7, 2e-3
+    s = gq.State(x=jnp.asarray(x0), v=jnp.asarray(v0), R=jnp.asarray(R0), omega=jnp.asarray(Om))
+    b = [jnp.asarray(np_b1d(t0, k)) for k in range(3)]
+    if mode == "position":
+        xs = [jnp.asarray(np_circle(t0, k)) for k in range(5)]
+        ref = gq.PositionRef(xd=xs[0], xd_dot=xs[1], xd_ddot=xs[2], xd_dddot=xs[3], xd_ddddot=xs[4], b1d=b[0],
+                             b1d_dot=b[1], b1d_ddot=b[2])
+        out = gq.position_control(s, ref, P, K)
+    else:
+        vs = [jnp.asarray(np_vd(t0, k)) for k in range(4)]
+        ref = gq.VelocityRef(vd=vs[0], vd_dot=vs[1], vd_ddot=vs[2], vd_dddot=vs[3], b1d=b[0], b1d_dot=b[1],
+                             b1d_ddot=b[2])
+        out = gq.velocity_control(s, ref, P, K)
+    A = np_force(mode, x0, v0, t0)
+    np.testing.assert_allclose(out.f, -A @ (R0 @ E3), rtol=1e-12)  # eq. (19) / (38)
+    Y = np_flow_rc(mode, x0, v0, R0, Om, t0, [-2 * h, -h, 0.0, h, 2 * h])
+    Rc = Y[2]
+    np.testing.assert_allclose(out.Rc, Rc, atol=1e-12)  # eqs. (22)-(23), (36) / (41)-(42), (52)
+    Rc_dot = (4 * (Y[3] - Y[1]) / (2 * h) - (Y[4] - Y[0]) / (4 * h)) / 3  # Richardson, O(h^4)
+    Rc_ddot = (4 * (Y[3] - 2 * Rc + Y[1]) / h**2 - (Y[4] - 2 * Rc + Y[0]) / (4 * h**2)) / 3
+    Oc = np_vee(Rc.T @ Rc_dot)  # eq. (22): hat(Omega_c) = R_c^T R_c'
+    Ocd = np_vee(Rc.T @ Rc_ddot)  # skew part of R_c^T R_c'' = hat(dOmega_c/dt)
+    assert np.linalg.norm(Oc) > 0.3 and np.linalg.norm(Ocd) > 0.3  # a non-trivial feed-forward
+    np.testing.assert_allclose(out.Omegac, Oc, rtol=1e-6, atol=1e-7 * np.linalg.norm(Oc))
+    np.testing.assert_allclose(out.Omegac_dot, Ocd, rtol=1e-6, atol=1e-6 * np.linalg.norm(Ocd))
+    eR, eO, M = np_moment(R0, Om, Rc, Oc, Ocd)
+    np.testing.assert_allclose(out.eR, eR, atol=1e-12)
+    np.testing.assert_allclose(out.eOmega, eO, atol=1e-6 * np.linalg.norm(Oc))
+    np.testing.assert_allclose(out.M, M, atol=1e-6 * np.linalg.norm(M))
+    # and to rounding when the numpy transcription of (8)-(11) is fed the library's Omega_c, dOmega_c
+    _, eO2, M2 = np_moment(R0, Om, np.asarray(out.Rc), np.asarray(out.Omegac), np.asarray(out.Omegac_dot))
+    np.testing.assert_allclose(out.eOmega, eO2, atol=1e-13)
+    np.testing.assert_allclose(out.M, M2, atol=1e-12)
+    np.testing.assert_allclose(out.Psi, 0.5 * np.trace(np.eye(3) - Rc.T @ R0), atol=1e-12)  # eq. (6)
 
 
 def test_heading_degenerate_is_flagged_not_nan():
@@ -150,7 +304,7 @@ def _rich_fd(Y, h, i):
     [
         gq.PositionCommand(xd=_circle, b1d=_b1d),
         gq.VelocityCommand(vd=_vd, b1d=_b1d),
-        gq.AttitudeCommand(Rd=_Rd, thrust="hover"),
+        gq.Segment(0.0, gq.AttitudeCommand(Rd=_Rd), gq.AttitudeControl(thrust="hover")),
     ],
     ids=["position", "velocity", "attitude"],
 )

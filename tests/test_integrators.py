@@ -1,4 +1,4 @@
-"""Integrators: RK4 order, SO(3) preservation of the Lie-group method, free rigid-body energy."""
+"""Integrators: RK4 and RKMK4 orders, SO(3) preservation of the Lie-group method, free rigid-body energy."""
 
 import functools
 
@@ -32,20 +32,37 @@ def _err(a, b):
     return np.sqrt(np.sum((a.x - b.x) ** 2) + np.sum((a.v - b.v) ** 2) + np.sum((a.R - b.R) ** 2) + np.sum((a.omega - b.omega) ** 2))
 
 
-def _slope(integrator):
+def _orders(integrator):
+    """Errors at dt, dt/2, dt/4 against a fine reference of the same method (float64) and the
+    observed orders log2(e(dt) / e(dt/2)), log2(e(dt/2) / e(dt/4))."""
     ref = _final(integrator, 1 / 2560)
     dts = [1 / 80, 1 / 160, 1 / 320]
     errs = [_err(_final(integrator, dt), ref) for dt in dts]
-    return np.polyfit(np.log(dts), np.log(errs), 1)[0], errs
+    return [np.log2(errs[0] / errs[1]), np.log2(errs[1] / errs[2])], errs
 
 
 def test_rk4_is_fourth_order():
-    slope, errs = _slope("rk4")
-    assert abs(slope - 4) < 0.3, (slope, errs)
+    orders, errs = _orders("rk4")
+    assert all(abs(q - 4) < 0.3 for q in orders), (orders, errs)
+    assert errs[-1] < 1e-7  # (the reference's own error, (1/8)^4 of e(dt/4), is below 1e-3 of it)
+
+
+def test_rkmk4_is_fourth_order():
+    orders, errs = _orders("rkmk4")
+    assert all(abs(q - 4) < 0.3 for q in orders), (orders, errs)
+    assert errs[-1] < 1e-7
 
 
 def test_rkmk4_agrees_with_rk4():
+    # two 4th-order methods: their difference at dt is O(dt^4), far below either's error at 1/80
     assert _err(_final("rkmk4", 1 / 2560), _final("rk4", 1 / 2560)) < 1e-10
+    assert _err(_final("rkmk4", 1 / 80), _final("rk4", 1 / 80)) > 1e-12  # (they are different methods)
+
+
+def test_euler_is_first_order():
+    ref = _final("rk4", 1 / 2560)
+    e = [_err(_final("euler", dt), ref) for dt in (1 / 160, 1 / 320)]
+    assert abs(np.log2(e[0] / e[1]) - 1) < 0.2, e
 
 
 def _free_body(s, t):

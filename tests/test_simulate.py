@@ -1,5 +1,7 @@
 """simulate: Section 7, Proposition 1, recovery from 178 deg, vmap/grad, validation, float32."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,85 +13,187 @@ from geoquad_jax.plots import segment_end_table
 
 P = gq.QuadParams.paper()
 K = gq.Gains.paper(P)
-MAN7 = gq.maneuvers.paper_section7()
+MAN7 = gq.maneuvers.paper_section7()  # the default: "waypoint" thrust in (b), (d), bare eq. (36)
+DT7 = 1e-3
 
 
 @pytest.fixture(scope="module")
 def section7():
-    return gq.simulate(gq.State.hover(), MAN7, P, K, dt=1e-3, t_final=12.0)
+    """THE one Section 7 simulation of this file (float64, dt = 1e-3), shared by the tests below."""
+    return gq.simulate(gq.State.hover(), MAN7, P, K, dt=DT7, t_final=12.0)
+
+
+def _at(tr, t):
+    return int(round(t / DT7))
+
+
+# Reference values at the switch times from the same run at dt = 2.5e-4 (float64, rk4).  Convergence:
+# between dt = 1e-3 and 5e-4 these states differ by at most X = 7e-11, between 5e-4 and 2.5e-4 by
+# 3e-12 (= X/16: 4th order), so the dt = 1e-3 run is within 16/15 X of the limit; the tolerance below
+# (5e-10, ~7 X) leaves room for rounding only.
+REF7 = {
+    4.0: ([7.51850223123, -0.074815978775, -0.424237801787], [2.999999543996, -1.282067062744e-07, -1.000000243685e-01]),
+    6.0: ([8.253862139526, 0.231464801097, 0.648895690704], [0.696646831107, 0.15222488204, -0.169693626027]),
+    8.0: ([5.996745673596, -8.005821751561e-04, 2.282548909612e-03], [-0.9803576966401, 6.231415353297e-03,
+                                                                      3.068552096225e-06]),
+    9.0: ([5.013645695849, -0.290548883938, 0.725390280885], [-0.980896385945, -1.285276123203, 0.21464497125]),
+    12.0: ([1.409444895798e-04, -2.273438055802e-04, -5.186426950273e-05], [-1.667027042121, 1.154760285372e-03,
+                                                                           -5.085339604638e-04]),
+}
+REF7_TOL = 5e-10
+# altitude lost in (b): max of x3 (down) over (b) minus x3(4), the max refined by the parabola through the
+# three samples around it (the raw sampled max sits below the true one by up to x3'' (dt/2)^2 / 2 = 1.7e-6
+# at dt = 1e-3).  dt = 1e-3 vs 5e-4: X = 1.3e-10; vs the dt = 2.5e-4 value below: 1.6e-10.
+REF7_LOST = 1.151017379666
+REF7_LOST_TOL = 1e-9
+
+
+def test_section7_states_converge_to_the_fine_reference(section7):
+    x, v = np.asarray(section7.state.x), np.asarray(section7.state.v)
+    for t, (xr, vr) in REF7.items():
+        n = _at(section7, t)
+        assert float(section7.t[n]) == pytest.approx(t, abs=1e-12)
+        np.testing.assert_allclose(x[n], xr, rtol=0, atol=REF7_TOL, err_msg=f"x({t})")
+        np.testing.assert_allclose(v[n], vr, rtol=0, atol=REF7_TOL, err_msg=f"v({t})")
 
 
 def test_section7_segment_end_errors(section7):
     """Thresholds, from the propositions' exponential rates:
 
-    (a) velocity (Prop. 6): 4 s of exponential decay at the linear rate kv/m = 5.6 1/s from
-        |ev(0)| ~ 1 m/s: |ev| < 1e-4, Psi < 1e-8.
-    (b), (d) attitude (Prop. 1): Psi < 1e-6 after 2 s, < 1e-3 after 1 s (tracking a 2 pi rad/s spin).
-    (c) position (Props. 3-4) starts ~5 m off x_d(6) with a tumbling vehicle: after 2 s the
-        linear decay e^{-2.8 t} allows a 0.004 factor; we ask |ex| < 0.05 |ex(6)|.
-    (e) position, 3 s from < 1 m: |ex|, |ev| < 1e-2, Psi < 1e-6.
+    (a) velocity (Prop. 6): 4 s of decay at the linear rate kv/m = 5.6 1/s from |ev| ~ 1 m/s leaves
+        ~1e-10; the attitude transient's coupling leaves more (5e-7 here): |ev| < 1e-5, Psi < 1e-12.
+    (b), (d) attitude (Prop. 1): Psi at the switch, against R_d(6) = R_d(9) = I, after 2 s / 1 s of
+        decay at rate 8/s (twice the slowest linearized root of J s^2 + kOmega s + kR) while tracking a
+        2 pi rad/s spin: Psi(6) < 1e-7, Psi(9) < 1e-4 (8.2e-9 and 1.3e-5 here).
+    (c) position (Props. 3-4): the waypoint thrust of (b) holds the vehicle within 1 m of x_c = x_d(6);
+        after 2 s at the linear rate 2.8 1/s (roots of s^2 + 5.6 s + 16) |ex| < 0.05 |ex(6)|.
+    (e) position, 3 s from |ex(9)| ~ 1.3 m at rate 2.8 1/s: 1.3 e^{-8.4} ~ 3e-4, so |ex| < 1e-3 and
+        |ev| < 5e-3 (|ev| ~ |s| |ex| with |s| = 4), Psi < 1e-9.
     """
     rows = {r["segment"]: r for r in segment_end_table(section7, MAN7)}
-    assert rows["a"]["ev"] < 1e-4 and rows["a"]["Psi"] < 1e-8
-    assert rows["b"]["Psi"] < 1e-6
-    ex6 = float(np.linalg.norm(section7.ex[6000]))
-    assert ex6 > 3.0  # the printed x_d(t) = [14 - t, 0, 0] starts far behind the vehicle
+    assert rows["a"]["ev"] < 1e-5 and rows["a"]["Psi"] < 1e-12
+    R = section7.state.R
+    psi6 = float(so3.psi(R[_at(section7, 6.0)], jnp.eye(3)))  # R_d(6) = exp(4 pi hat(e2)) = I
+    psi9 = float(so3.psi(R[_at(section7, 9.0)], jnp.eye(3)))  # R_d(9) = exp(2 pi hat(e1)) = I
+    assert psi6 < 1e-7 and rows["b"]["Psi"] < 1e-6
+    assert psi9 < 1e-4 and rows["d"]["Psi"] < 1e-3
+    ex6 = float(np.linalg.norm(section7.ex[_at(section7, 6.0)]))
+    assert 0.1 < ex6 < 1.0  # (the "projected" thrust of the old reproduction left it ~5 m off)
     assert rows["c"]["ex"] < 0.05 * ex6
-    assert rows["d"]["Psi"] < 1e-3
-    assert rows["e"]["ex"] < 1e-2 and rows["e"]["ev"] < 1e-2 and rows["e"]["Psi"] < 1e-6
-    assert np.all(np.isfinite(np.asarray(section7.state.x)))
+    assert rows["e"]["ex"] < 1e-3 and rows["e"]["ev"] < 5e-3 and rows["e"]["Psi"] < 1e-9
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(section7))
     # the mode schedule (a)-(e)
     np.testing.assert_array_equal(np.asarray(section7.mode)[[0, 4000, 6000, 8000, 9000, 12000]], [2, 0, 1, 0, 1, 1])
     # (e): b1d = e2 and x_d'' = 0, so by Prop. 5 the first body axis converges to e2
     np.testing.assert_allclose(np.asarray(section7.state.R[-1])[:, 0], [0, 1, 0], atol=1e-3)
 
 
+def test_section7_waypoint_thrust_in_the_attitude_segments(section7):
+    """In (b) and (d) the thrust is eq. (19) toward the frozen waypoints [8, 0, 0] and [6, 0, 0]."""
+    x, v, R = (np.asarray(a) for a in (section7.state.x, section7.state.v, section7.state.R))
+    for t0, t1, xc in ((4.0, 6.0, [8.0, 0, 0]), (8.0, 9.0, [6.0, 0, 0])):
+        n = np.arange(_at(section7, t0), _at(section7, t1), 97)
+        f = np.einsum("ni,ni->n", 16 * 4.34 * (x[n] - xc) + 5.6 * 4.34 * v[n] + 4.34 * 9.81 * np.array([0, 0, 1.0]),
+                      R[n][:, :, 2])
+        np.testing.assert_allclose(np.asarray(section7.f)[n], f, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(section7.ex)[n], x[n] - xc, atol=1e-12)
+
+
 def test_section7_altitude_loss_in_b(section7):
-    x3 = np.asarray(section7.state.x[4000:6000, 2])
-    lost = x3.max() - x3[0]
-    assert 0.3 < lost < 1.5  # the paper: "the quadrotor altitude decreases by 1 meter"
+    x3 = np.asarray(section7.state.x[:, 2])
+    seg = np.asarray(section7.segment)
+    ib = np.nonzero(seg == 1)[0]
+    j = ib[np.argmax(x3[ib])]
+    y0, y1, y2 = x3[j - 1], x3[j], x3[j + 1]
+    peak = y1 - (y2 - y0) ** 2 / (8 * (y2 - 2 * y1 + y0))  # vertex of the parabola through the 3 samples
+    lost = peak - x3[ib[0]]
+    assert abs(lost - REF7_LOST) < REF7_LOST_TOL, lost
+    # the raw sampled max lies below the true one by at most max|x3''| (dt/2)^2 / 2 (|x3''| < 14 m/s^2)
+    raw = x3[ib].max() - x3[ib[0]]
+    assert REF7_LOST - 14 * (DT7 / 2) ** 2 / 2 <= raw <= REF7_LOST + REF7_LOST_TOL
+    # the paper: "the quadrotor altitude decreases by about 1 meter" in (b); 1.15 m is "about 1 meter"
+    # (within 25 %), while the old "projected" reading of the unprinted thrust law gives 0.80 m
+    assert 0.75 < lost < 1.25
 
 
-def test_section7_heading_singularity_is_reported(section7):
-    # as printed, (c) drives b3c through b1d = e1: the run must say so
-    assert int(section7.flags[-1]) & gq.FLAG_HEADING_DEGENERATE
-    assert not int(section7.flags[5999]) & gq.FLAG_HEADING_DEGENERATE
+def test_section7_default_has_no_heading_degeneracy(section7):
+    # the bare eq. (36) (heading_tol=None) with the waypoint thrust never comes near b3c || b1d
+    fl = np.asarray(section7.flags)
+    assert not np.any(fl & (gq.FLAG_HEADING_DEGENERATE | gq.FLAG_HEADING_NEAR_DEGENERATE))
+    assert int(fl[-1]) == 0, gq.describe_flags(int(fl[-1]))
+    # directly: sin(b3c, b1d) stays well above the near-degenerate threshold 0.05 in (a), (c), (e)
+    b3c = np.asarray(section7.Rc)[:, :, 2]
+    seg = np.asarray(section7.segment)
+    b1d = np.where((seg == 4)[:, None], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0])  # e2 in (e), e1 in (a), (c)
+    mode = np.asarray(section7.mode)
+    sin = np.linalg.norm(np.cross(b3c, b1d), axis=1)
+    assert sin[mode != 0].min() > 0.2
+
+
+def test_section7_projected_variant_reports_the_heading_singularity():
+    # the old reproduction ("projected" thrust, heading_tol 0.1): (c) starts ~5 m ahead of x_d(6) and
+    # drives b3c through b1d = e1 at t ~ 6.08 s: the run must say so
+    man = gq.maneuvers.paper_section7("projected", 0.1)
+    tr = gq.simulate(gq.State.hover(), man, P, K, dt=2e-3, t_final=6.2)
+    fl = np.asarray(tr.flags)
+    assert float(np.linalg.norm(tr.ex[3000])) > 3.0
+    assert int(fl[-1]) & gq.FLAG_HEADING_DEGENERATE
+    assert not int(fl[2999]) & gq.FLAG_HEADING_DEGENERATE
+    assert np.all(np.isfinite(np.asarray(tr.state.x)))
 
 
 def _attitude_run(R0, Om0, T=6.0):
     def Rd(t):
         return so3.exp(jnp.stack([0.2 * jnp.sin(t), 0.3 * t, 0.0 * t]))
 
-    cmd = gq.AttitudeCommand(Rd=Rd, thrust="hover")
+    seg = gq.Segment(0.0, gq.AttitudeCommand(Rd=Rd), gq.AttitudeControl(thrust="hover"))
     s0 = gq.State(x=jnp.zeros(3), v=jnp.zeros(3), R=R0, omega=Om0)
-    return gq.simulate(s0, cmd, P, K, dt=2e-3, t_final=T), Rd
+    return gq.simulate(s0, seg, P, K, dt=2e-3, t_final=T), Rd
 
 
 def test_proposition1_exponential_decay_and_lyapunov():
-    """From (12)-(13): Psi decays exponentially, (14) holds, and the Lyapunov function of the
-    proof, V = eOmega.J eOmega / 2 + kR Psi, never increases."""
+    """Prop. 1 from (12)-(13): Psi decays exponentially, Psi(t) <= min{2, alpha e^{-beta t}} (14), and the
+    Lyapunov function of the proof, V = eOmega.J eOmega / 2 + kR Psi, never increases.
+
+    The rate: with (11) the error dynamics are J eOmega' = -kR eR - kOmega eOmega, eR' -> eOmega near
+    R = R_d, so per body axis J_i s^2 + kOmega s + kR = 0; the slowest root is lam = -3.98 1/s (axis 1)
+    and Psi ~ |eR|^2 / 2 decays at 2 lam."""
     Rd0 = np.eye(3)
     axis = np.array([1.0, 2.0, -1.0]) / np.sqrt(6)
     R0 = so3.exp(jnp.asarray(axis * np.deg2rad(170)))
-    lam = 0.1377
+    Jd = np.diag(np.asarray(P.J))
+    lam_max = Jd.max()
     # eOmega(0) inside the bound (13): |eOmega|^2 < 2/lam_max kR (2 - Psi)
     psi0 = float(so3.psi(R0, jnp.asarray(Rd0)))
-    bound = 2 / lam * 8.81 * (2 - psi0)
+    bound = 2 / lam_max * 8.81 * (2 - psi0)
     tr, _ = _attitude_run(R0, jnp.zeros(3))
     eO0 = float(np.linalg.norm(tr.eOmega[0]))
     assert psi0 < 2 and eO0 ** 2 < bound  # (12), (13)
     Psi = np.asarray(tr.Psi)
     t = np.asarray(tr.t)
-    assert Psi.max() <= 2.0  # (14): Psi <= min{2, ...}
-    tail = t > 2.0
-    rate = -np.polyfit(t[tail], np.log(Psi[tail]), 1)[0]
-    assert rate > 1.0  # exponential decay with a fitted rate > 0 (here ~2/s or more)
-    beta = rate / 2
-    alpha = np.max(Psi * np.exp(beta * t))
-    assert np.all(Psi <= alpha * np.exp(beta * t) + 1e-15) and alpha < 50  # (14)
+    assert Psi[0] > 1.9  # a large initial error: 170 deg
+    # the converged part (Psi < 1e-3), above rounding (Psi > 1e-14): log Psi is a line of slope 2 lam
+    roots = [np.roots([j, 2.54, 8.81]) for j in Jd]
+    assert all(np.all(np.isreal(r)) for r in roots)
+    slow = max(float(np.max(np.real(r))) for r in roots)  # -3.98
+    conv = (Psi < 1e-3) & (Psi > 1e-14)
+    assert conv.sum() > 500
+    rate, _ = np.polyfit(t[conv], np.log(Psi[conv]), 1)
+    assert 1.05 * 2 * slow < rate < 0.95 * 2 * slow, (rate, 2 * slow)  # negative, ~ -8 1/s
+    # (14) as a prediction: alpha, beta from the first half, checked on the second half
+    half = t <= 3.0
+    c1 = conv & half
+    beta = -0.95 * np.polyfit(t[c1], np.log(Psi[c1]), 1)[0]
+    alpha = float(np.max(Psi[half] * np.exp(beta * t[half])))
+    assert beta > 0 and alpha < 1e4
+    late = ~half
+    env = np.minimum(2.0, alpha * np.exp(-beta * t[late]))
+    assert np.all(Psi[late] <= env), np.max(Psi[late] / env)
+    assert np.all(Psi < 2.0)
     eO = np.asarray(tr.eOmega)
     V = 0.5 * np.einsum("ni,ij,nj->n", eO, np.asarray(P.J), eO) + 8.81 * Psi
     assert np.all(np.diff(V) <= 1e-9 * V[0])
+    assert V[-1] < 1e-12 * V[0]
 
 
 def test_position_mode_recovers_from_178_degrees():
@@ -138,15 +242,17 @@ def test_simulate_inside_a_user_jit_matches_top_level():
 def test_no_recompilation_when_states_gains_params_change():
     import dataclasses
 
-    from geoquad_jax import _simulate as S
+    from geoquad_jax._parallel import compile_count
 
-    gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
-    n = S._simulate._cache_size()
+    # the first call compiles the simulation and the eager casts of Python floats (weak types)
+    gq.simulate(S_TILT, HOVER, dataclasses.replace(P, m=4.0), dataclasses.replace(K, kR=8.0, kOmega=jnp.asarray(2.5)),
+                dt=5e-3, t_final=1.0)
     s1 = S_TILT.replace(x=S_TILT.x + 1.0, omega=jnp.asarray([0.3, -0.2, 0.1]))
     p1 = dataclasses.replace(P, m=5.0, J=P.J * 1.1)  # Python float: cast before the jit
     k1 = dataclasses.replace(K, kR=9.5, kOmega=jnp.asarray(3.0))
+    n = compile_count()  # (after building the inputs: their eager ops compile too)
     tr = gq.simulate(s1, HOVER, p1, k1, dt=5e-3, t_final=1.0)
-    assert S._simulate._cache_size() == n
+    assert compile_count() == n
     assert float(tr.state.x[0, 0]) == pytest.approx(1.0)
 
 
@@ -228,7 +334,9 @@ def test_bad_maneuvers_raise():
     with pytest.raises(TypeError):
         gq.Segment(0.0, "not a command")
     with pytest.raises(ValueError, match="x3d"):
-        gq.AttitudeCommand(Rd=np.eye(3), thrust="eq15")
+        gq.Segment(0.0, gq.AttitudeCommand(Rd=np.eye(3)), gq.AttitudeControl(thrust="eq15"))
+    with pytest.raises(TypeError):
+        gq.AttitudeCommand(Rd=np.eye(3), thrust="eq15")  # the thrust law is the controller's, not the command's
 
 
 def test_nan_command_raises():
@@ -247,3 +355,21 @@ def test_mixer_roundtrip_and_determinant():
     f2, M2, sat = gq.saturate_wrench(f, M, P, 11.0)
     assert bool(sat)
     np.testing.assert_allclose(gq.thrusts_from_wrench(f2, M2, P), np.clip(np.asarray(fi), 0, 11.0), atol=1e-12)
+
+
+def test_cli_maneuver_paper_writes_figure_and_json(tmp_path, capsys):
+    """The README's first command, `geoquad maneuver paper`, on a short horizon (defaults otherwise)."""
+    import json
+
+    from geoquad_jax.cli import main
+
+    out = tmp_path / "m"
+    assert main(["maneuver", "paper", "--t-final", "0.5", "--out", str(out)]) == 0
+    png = out / "maneuver_paper.png"
+    assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = json.loads((out / "maneuver_paper.json").read_text())
+    assert [r["segment"] for r in res["segments"]] == ["a"]  # 0.5 s: segment (a) only
+    r = res["segments"][0]
+    assert r["mode"] == "velocity" and all(math.isfinite(r[k]) for k in ("ev", "Psi", "eOmega"))
+    assert res["flags"] == 0 and res["dt"] == 1e-3
+    assert "maneuver_paper.png" in capsys.readouterr().out

@@ -22,7 +22,8 @@ INTEG = "euler"
 @pytest.fixture(scope="module")
 def task():
     groups = [
-        S.circle_group((2.0,), t_final=0.25),
+        # 5 instances that differ in command params (speeds), mass and inertia (robust = 0.2)
+        S.circle_group((1.0, 1.5, 2.0, 2.5, 3.0), t_final=0.25, robust=0.2, seed=3),
         S.hover_group(fixed_angles=[179.0], t_final=0.25),  # near-180 deg initial attitude error
     ]
     f = L.make_task_loss(groups, DT, L.Weights(), integrator=INTEG)
@@ -61,15 +62,22 @@ def test_jacfwd_equals_jacrev(task):
 
 
 def test_struct_of_arrays_loss_equals_vmap(task):
-    """Large groups are batched struct-of-arrays (the single-instance step transformed); in
-    float64 its loss, per-instance aux and forward-mode gradient equal the plain vmap layout's
-    (the fixture's groups have one instance each, so "auto" ran them with vmap)."""
-    assert all(g.size * task["theta"].shape[0] < L.AUTO_SOA_MIN_WORK for g in task["groups"])
+    """Groups are batched struct-of-arrays (the single-instance step transformed) or with jax.vmap;
+    in float64 the loss, per-instance aux and forward-mode gradient of the two layouts agree.  The
+    fixture's circle group has 5 instances that differ in command params (speeds), mass and inertia;
+    "auto" ran the fixture with vmap (instances x parameters below AUTO_SOA_MIN_WORK)."""
+    g = task["groups"][0]
+    assert g.size == 5
+    m = np.asarray(g.params.m)
+    J = np.asarray(g.params.J)
+    assert len(set(np.round(m, 9))) == 5 and len({tuple(np.round(np.diag(j), 9)) for j in J}) == 5
+    assert all(gr.size * task["theta"].shape[0] < L.AUTO_SOA_MIN_WORK for gr in task["groups"])
     f_s = L.make_task_loss(task["groups"], DT, L.Weights(), integrator=INTEG, layout="soa")
     val, grad, aux = jax.jit(L.make_value_and_grad(f_s, "forward"))(task["theta"], task["data"])
     np.testing.assert_allclose(val, task["val"], rtol=1e-10)
     np.testing.assert_allclose(grad, task["grad"], rtol=1e-9, atol=1e-14)
-    for name in aux:
+    assert np.shape(aux["circle"]) == (5,) and len(set(np.round(np.asarray(aux["circle"]), 12))) == 5
+    for name in task["aux"]:
         np.testing.assert_allclose(aux[name], task["aux"][name], rtol=1e-10, err_msg=name)
     with pytest.raises(ValueError, match="layout"):
         L.make_task_loss(task["groups"], DT, layout="aos")

@@ -40,7 +40,7 @@ def add_parser(subparsers):
                               description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
     from .scenarios import TASKS
 
-    p.add_argument("--task", choices=TASKS, default="circle")
+    p.add_argument("--task", choices=TASKS + ("basin",), default="circle")
     p.add_argument("--speed", type=positive_float, nargs="+", default=None,
                    help="circle / figure-eight speed(s) [m/s], each > 0")
     p.add_argument("--iterations", type=positive_int, default=200)
@@ -68,6 +68,9 @@ def add_parser(subparsers):
     p.add_argument("--es", action="store_true", help="also run the ES baseline at the same rollout budget")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-figures", action="store_true")
+    from .basin_task import add_arguments as _basin_arguments
+
+    _basin_arguments(p)
     add_common(p, out_default="tune_out")
     p.set_defaults(func=run)
     return p
@@ -95,6 +98,10 @@ def _check(args):
 
 def run(args):
     _check(args)
+    if args.task == "basin" or args.motor_limit is not None:  # --task basin: geoquad_tuning.basin_task
+        from .basin_task import run_cli
+
+        return run_cli(args)
 
     import jax.numpy as jnp
     import numpy as np
