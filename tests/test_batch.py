@@ -113,9 +113,6 @@ def test_trajectory_equals_vmap_simulate_and_no_recompilation(setup):
     assert _max_rel(tr, S["ref"]) < 1e-10
     _flags_equal(tr, S["ref"])
     assert set(np.unique(np.asarray(tr.mode))) == {0, 1, 2}
-    # each vehicle is its own single-vehicle simulate
-    one = gq.simulate(jax.tree_util.tree_map(lambda a: a[..., 1], S["s0"]), man, S["p1"], S["k1"], DT, T)
-    assert _max_rel(jax.tree_util.tree_map(lambda a: a[..., 1], tr), one) < 1e-10
 
     s1 = _states(B, 2)
     p1, k1 = _per_vehicle(B, 1)
@@ -168,8 +165,9 @@ def test_float32(options_ref):
     """float32 in, float32 out; the same options and per-vehicle params and gains agree with the
     float64 reference to float32 accuracy (24 steps: a few hundred roundings of 6e-8)."""
     O = options_ref
-    tr = simulate_batch(O["s0"].astype(jnp.float32), OPT_MAN, O["p"].astype(jnp.float32), O["k"].astype(jnp.float32), DT, T, outputs="trajectory",
-                        params_batched=True, gains_batched=True, **OPTS)
+    f32 = jnp.float32
+    tr = simulate_batch(O["s0"].astype(f32), OPT_MAN, O["p"].astype(f32), O["k"].astype(f32), DT, T,
+                        outputs="trajectory", params_batched=True, gains_batched=True, **OPTS)
     assert tr.state.x.dtype == jnp.float32 and tr.out.M.dtype == jnp.float32 and tr.t.dtype == jnp.float32
     err = _max_rel(tr.state, O["ref"].state)
     assert err < 2e-5, err

@@ -20,6 +20,9 @@ Properties (the numbers of the issue's contract):
 5. Layouts: ``simulate_batch(layout="soa")`` and ``layout="vmap"`` agree on flags exactly
    and on finite states/outputs to 1e-9 relative (float64).
 
+Tests listed in KNOWN_FAILING (at the end) each isolate one contract violation that this
+suite found in the library; they fail until it is fixed, and the others keep exploring.
+
 Compile time dominates, so hypothesis only draws VALUES: each value-level property runs
 through one module-level compiled function with fixed shapes, dtypes and static arguments
 (a test fails if a new example recompiles).
@@ -104,6 +107,7 @@ EXAMPLES = {
     "traced_float32": (40, 1000),
     "traced_extreme": (40, 600),  # per integrator (euler; rk4, rkmk4 in the large profile)
     "traced_saturation_nonfinite": (20, 300),
+    "traced_motor_limit_bounds": (10, 200),
     "layouts": (20, 300),
     "soa_jit_mixed": (0, 200),
     "layouts_three_modes": (0, 200),
@@ -641,7 +645,9 @@ def _compare_conditioned(test, got, ref, ref_pert, rows, tol, sens_max, what, la
     err = _row_errors(got, ref, rows)
     err2 = _row_errors(got, ref, rows, n_max=2)
     om = np.asarray(ref["omega"][rows], np.float64)
-    omega_max = np.where(np.isfinite(om).all(axis=(1, 2)), np.linalg.norm(np.nan_to_num(om), axis=-1).max(-1), np.inf)
+    with np.errstate(over="ignore", invalid="ignore"):  # |Omega| ~ 1e300 overflows the norm: inf, as it should
+        omega_max = np.where(np.isfinite(om).all(axis=(1, 2)), np.linalg.norm(np.nan_to_num(om), axis=-1).max(-1),
+                             np.inf)
     fails = []
     for j, b in enumerate(rows):
         strict = sens[j] <= sens_max and omega_max[j] <= STRICT_OMEGA
@@ -950,6 +956,37 @@ def test_traced_extreme_valid_inputs_finite_or_flagged(integrator, batch):
         arrs = _run_traced(_extreme_fn(integrator), [b[1] for b in batch], np.float64)
         fails = _check_finite_or_flagged(test, arrs, labels)
         fails += _check_expected_bits(test, arrs, labels, [None] * len(batch), [b[3] for b in batch])
+    _fail(test, fails)
+
+
+_watch_motor = _CompileWatch("traced_motor_limit_bounds")
+
+
+@_cfg("traced_motor_limit_bounds")
+@given(batch=_batch_of(("valid",)))
+def test_traced_motor_limit_bounds_every_applied_thrust(batch):
+    """With motor_limit, the Trajectory reports the APPLIED wrench (closed_loop's docstring):
+    at every sample, the last one included, the total thrust f is a sum of four rotor
+    thrusts clipped to [0, motor_limit], so 0 <= f <= 4 motor_limit wherever it is finite."""
+    test = "traced_motor_limit_bounds"
+    labels = [b[0] for b in batch]
+    note(f"samples: {labels}")
+    c = _COUNTS[test]
+    c["examples"] += 1
+    c["inputs"] += len(batch)
+    c["accepted_valid"] += sum(b[3] for b in batch)
+    with _watch_motor():
+        arrs = _run_traced(_extreme_fn("euler"), [b[1] for b in batch], np.float64)
+    f = arrs["f"]
+    fin = np.isfinite(f)
+    out = fin & ((f < -1e-9 * 4 * XMOTOR) | (f > (1 + 1e-9) * 4 * XMOTOR))
+    fails = []
+    if out.any():
+        c["thrust_out_of_bounds"] += int(out.sum())
+        b, n = np.argwhere(out)[0]
+        fails.append(f"applied thrust out of [0, 4 motor_limit = {4 * XMOTOR:g}]: f = {f[b, n]:.6g} at sample n={n} of "
+                     f"{f.shape[1] - 1} (sample {b}, {labels[b]}), flags {T.describe_flags(arrs['flags'][b, n])}; "
+                     f"samples out of bounds at n = {sorted(set(np.argwhere(out)[:, 1].tolist()))}")
     _fail(test, fails)
 
 
@@ -1818,7 +1855,7 @@ def test_boundary_rejects_asymmetric_J_at_any_scale(no_compile, case):
 #: come from the others
 KNOWN_FAILING = ("boundary_simulate_command_shapes", "boundary_batch_s0_shapes", "boundary_cast_to_state_dtype",
                  "boundary_J_asymmetry_scale", "traced_nonfinite_state", "traced_reflected_Rd",
-                 "traced_saturation_nonfinite")
+                 "traced_saturation_nonfinite", "traced_motor_limit_bounds")
 
 
 def test_example_budget_of_the_large_profile():

@@ -22,10 +22,27 @@ S0 = gq.State(x=jnp.asarray([0.2, -0.1, 0.1]), v=jnp.zeros(3), R=so3.exp(jnp.asa
               omega=jnp.asarray([0.3, 0.2, -0.4]))
 
 
+@functools.partial(jax.jit, static_argnames="integrator")
+def _run(dt, n, integrator):
+    """n steps of the integrator on the closed-loop vector field from S0, t = i dt; dt and n traced,
+    so one compilation per integrator serves every step size."""
+    F = gq.closed_loop(gq.Maneuver([gq.Segment(0.0, CMD)]), P, K, 0)  # the vector field simulate integrates
+    method = gq.INTEGRATORS[integrator]
+    return jax.lax.fori_loop(0, n, lambda i, s: method(F, s, i * dt, dt)[0], S0)
+
+
 @functools.lru_cache(maxsize=None)
 def _final(integrator, dt, T=1.0):
-    tr = gq.simulate(S0, CMD, P, K, dt=dt, t_final=T, integrator=integrator, save_every=int(round(T / dt)))
-    return jax.tree_util.tree_map(lambda a: np.asarray(a[-1]), tr.state)
+    n = int(round(T / dt))
+    s = _run(jnp.asarray(dt), jnp.asarray(n, jnp.int32), integrator)
+    return jax.tree_util.tree_map(np.asarray, s)
+
+
+def test_traced_step_size_loop_equals_simulate():
+    tr = gq.simulate(S0, CMD, P, K, dt=1 / 80, t_final=1.0, integrator="rkmk4", save_every=80)
+    got = _final("rkmk4", 1 / 80)
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(tr.state)):
+        np.testing.assert_allclose(a, np.asarray(b)[-1], rtol=0, atol=1e-12)
 
 
 def _err(a, b):

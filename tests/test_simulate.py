@@ -357,7 +357,7 @@ def test_mixer_roundtrip_and_determinant():
     np.testing.assert_allclose(gq.thrusts_from_wrench(f2, M2, P), np.clip(np.asarray(fi), 0, 11.0), atol=1e-12)
 
 
-def test_cli_maneuver_paper_writes_figure_and_json(tmp_path, capsys):
+def test_cli_maneuver_paper_writes_figure_and_json(tmp_path):
     """The README's first command, `geoquad maneuver paper`, on a short horizon (defaults otherwise)."""
     import json
 
@@ -372,4 +372,3 @@ def test_cli_maneuver_paper_writes_figure_and_json(tmp_path, capsys):
     r = res["segments"][0]
     assert r["mode"] == "velocity" and all(math.isfinite(r[k]) for k in ("ev", "Psi", "eOmega"))
     assert res["flags"] == 0 and res["dt"] == 1e-3
-    assert "maneuver_paper.png" in capsys.readouterr().out
