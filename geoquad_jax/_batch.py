@@ -138,16 +138,25 @@ def simulate_batch(
         raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(params).__name__}")
     if not isinstance(gains, Gains):
         raise TypeError(f"gains must be a geoquad_jax.Gains, got {type(gains).__name__}")
-    for fld, nd in (("x", 2), ("v", 2), ("R", 3), ("omega", 2)):
-        if np.ndim(getattr(s0, fld)) != nd:
-            raise ValueError(
-                f"s0.{fld} must have shape {(3,) * (nd - 1) + ('B',)} (batch LAST), got {np.shape(getattr(s0, fld))}; "
-                "for one vehicle use simulate"
-            )
-    B = _check_batched_tree(s0, "s0", lambda t: None)
-    if B < 1:
-        raise ValueError("the batch is empty")
+    shapes = {f: tuple(np.shape(getattr(s0, f))) for f in ("x", "v", "R", "omega")}
+    for fld, want in (("x", (3,)), ("v", (3,)), ("R", (3, 3)), ("omega", (3,))):
+        got = shapes[fld]
+        if len(got) != len(want) + 1 or got[:-1] != want:
+            raise ValueError(f"s0.{fld} must have shape {want + ('B',)} (batch LAST), got {got}; for one vehicle "
+                             "use simulate")
+    B = shapes["x"][-1]
+    if B < 1 or any(sh[-1] != B for sh in shapes.values()):
+        raise ValueError(f"s0 needs one common batch size B >= 1 on the last axis, got shapes {shapes}")
+    # dtypes and shapes as given, then values as the rollout will see them (1e-60 is 0 in float32)
     validate_state_batch(s0)
+    for tree, name, single, batched in ((params, "params", validate_params, params_batched),
+                                        (gains, "gains", validate_gains, gains_batched)):
+        if batched:
+            _check_batched_tree(tree, name, single, B)
+        else:
+            single(tree)
+    dtype = jnp.result_type(s0.x)
+    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
     if params_batched:
         _check_batched_tree(params, "params", validate_params, B)  # shapes (vehicle 0)
         validate_params_batch(params)  # values (every vehicle)
@@ -168,9 +177,6 @@ def simulate_batch(
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     batch = Batch(layout=layout, params=bool(params_batched), gains=bool(gains_batched), min_fanout=min_fanout)
     check_commands(maneuver)
-    # strong-typed arrays of one dtype: Python floats (weak types) would retrace
-    dtype = jnp.result_type(s0.x)
-    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
     fn = _chunk_fn(float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
     key = ("simulate_batch", float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
     bargs = (s0,) + ((params,) if batch.params else ()) + ((gains,) if batch.gains else ())

@@ -103,10 +103,19 @@ def _const(value):
     return Constant(value)
 
 
-def _bind(fn, params):
-    if params is None:
-        return lambda t: jnp.asarray(fn(t))
-    return lambda t: jnp.asarray(fn(t, params))
+def _shaped(name, a, shape):
+    """A command output with its required shape (static, so this holds under a trace too)."""
+    a = jnp.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"the command's {name} must have shape {shape}, got {a.shape}")
+    return a
+
+
+def _bind(fn, params, name=None, shape=None):
+    call = (lambda t: fn(t)) if params is None else (lambda t: fn(t, params))
+    if shape is None:
+        return lambda t: jnp.asarray(call(t))
+    return lambda t: _shaped(name, call(t), shape)
 
 
 def cast_tree(tree, dtype):
@@ -136,8 +145,8 @@ class PositionCommand:
         _set_fn(self, "b1d")
 
     def sample(self, t) -> PositionRef:
-        x = taylor(_bind(self.xd, self.params), t, 4)
-        b = taylor(_bind(self.b1d, self.params), t, 2)
+        x = taylor(_bind(self.xd, self.params, "xd", (3,)), t, 4)
+        b = taylor(_bind(self.b1d, self.params, "b1d", (3,)), t, 2)
         return PositionRef(
             xd=x[0], xd_dot=x[1], xd_ddot=x[2], xd_dddot=x[3], xd_ddddot=x[4], b1d=b[0], b1d_dot=b[1], b1d_ddot=b[2]
         )
@@ -160,8 +169,8 @@ class VelocityCommand:
         _set_fn(self, "b1d")
 
     def sample(self, t) -> VelocityRef:
-        v = taylor(_bind(self.vd, self.params), t, 3)
-        b = taylor(_bind(self.b1d, self.params), t, 2)
+        v = taylor(_bind(self.vd, self.params, "vd", (3,)), t, 3)
+        b = taylor(_bind(self.b1d, self.params, "b1d", (3,)), t, 2)
         return VelocityRef(vd=v[0], vd_dot=v[1], vd_ddot=v[2], vd_dddot=v[3], b1d=b[0], b1d_dot=b[1], b1d_ddot=b[2])
 
 
@@ -185,7 +194,7 @@ class AttitudeCommand:
             _set_fn(self, "x3d")
 
     def sample(self, t) -> AttitudeRef:
-        Rs = taylor(_bind(self.Rd, self.params), t, 2)
+        Rs = taylor(_bind(self.Rd, self.params, "Rd", (3, 3)), t, 2)
         Rd, Rd_dot, Rd_ddot = Rs
         Omegad = _so3.vee(_so3.mm(Rd.T, Rd_dot))
         Omegad_dot = _so3.vee(_so3.mm(Rd.T, Rd_ddot))
@@ -193,5 +202,5 @@ class AttitudeCommand:
             z = jnp.zeros((), Rd.dtype)
             h = [z, z, z]
         else:
-            h = taylor(_bind(self.x3d, self.params), t, 2)
+            h = taylor(_bind(self.x3d, self.params, "x3d", ()), t, 2)
         return AttitudeRef(Rd=Rd, Omegad=Omegad, Omegad_dot=Omegad_dot, x3d=h[0], x3d_dot=h[1], x3d_ddot=h[2])

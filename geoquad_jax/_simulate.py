@@ -139,13 +139,16 @@ def simulate(
     """
     maneuver = as_maneuver(maneuver)
     validate_state(s0, "s0")
+    validate_params(params)  # types, shapes and dtypes (and values as given) ...
+    validate_gains(gains)
+    # ... then cast (outside the jit: Python floats and other dtypes would retrace) and check the
+    # values again as the rollout will see them (1e-60 is 0 in float32)
+    dtype = jnp.result_type(s0.x)
+    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
     validate_params(params)
     validate_gains(gains)
     n_steps = validate_time(dt, t_final)
     motor_limit = validate_options(integrator, save_every, n_steps, motor_limit)
     check_commands(maneuver)
-    # cast outside the jit: Python floats and arrays of another dtype would otherwise retrace
-    dtype = jnp.result_type(s0.x)
-    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
     return _simulate(s0, maneuver, params, gains, dt=float(dt), n_steps=n_steps, integrator=integrator,
                      save_every=save_every, motor_limit=motor_limit)

@@ -9,9 +9,23 @@ import jax.numpy as jnp
 from ._dynamics import dynamics, saturate_wrench
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, as_maneuver
-from ._types import FLAG_MOTOR_SATURATED, Gains, QuadParams, State
+from ._types import FLAG_MOTOR_SATURATED, FLAG_NONFINITE, Gains, QuadParams, State
 
-__all__ = ["make_step", "closed_loop"]
+__all__ = ["make_step", "closed_loop", "applied_control"]
+
+
+def applied_control(maneuver: Maneuver, s: State, t, idx, p: QuadParams, k: Gains, motor_limit=None):
+    """The ControlOutput of segment ``idx`` at (s, t) with the wrench actually applied: with
+    ``motor_limit``, each rotor thrust of eq. (1) clipped to ``[0, motor_limit]`` (f and M
+    then hold the clipped wrench, FLAG_MOTOR_SATURATED marks a clip, and FLAG_NONFINITE a
+    wrench that the mixer made non-finite)."""
+    out = maneuver.control(s, t, idx, p, k)
+    if motor_limit is None:
+        return out
+    f, M, sat = saturate_wrench(out.f, out.M, p, motor_limit)
+    bad = ~(jnp.isfinite(f) & jnp.all(jnp.isfinite(M)))
+    fl = out.flags | jnp.where(sat, FLAG_MOTOR_SATURATED, 0) | jnp.where(bad, FLAG_NONFINITE, 0)
+    return out.replace(f=f, M=M, flags=fl.astype(jnp.int32))
 
 
 def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=None):
@@ -22,10 +36,7 @@ def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=No
     rotor was clipped (the commanded wrench is the controller's: ``maneuver.control``)."""
 
     def F(s, t):
-        out = maneuver.control(s, t, idx, p, k)
-        if motor_limit is not None:  # out then holds the APPLIED wrench, and the flag says it was clipped
-            f, M, sat = saturate_wrench(out.f, out.M, p, motor_limit)
-            out = out.replace(f=f, M=M, flags=out.flags | jnp.where(sat, FLAG_MOTOR_SATURATED, 0).astype(jnp.int32))
+        out = applied_control(maneuver, s, t, idx, p, k, motor_limit)
         return dynamics(s, out.f, out.M, p), out
 
     return F
@@ -54,7 +65,7 @@ class _Step:
     def sample(self, s: State, n, p: QuadParams, k: Gains):
         m = self.maneuver
         idx = m.segment_index(jnp.maximum(jnp.asarray(n, jnp.int32) - 1, 0), self.dt)
-        return m.control(s, self._t(n, s.x.dtype), idx, p, k), idx, m.mode_at(idx)
+        return applied_control(m, s, self._t(n, s.x.dtype), idx, p, k, self.motor_limit), idx, m.mode_at(idx)
 
 
 def make_step(maneuver, dt: float, integrator: str = "rk4", motor_limit: float | None = None):

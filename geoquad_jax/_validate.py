@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _so3
-from ._types import FLAG_BAD_GAINS, FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, Gains, QuadParams, State
+from ._types import FLAG_BAD_GAINS, FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, FLAG_NONFINITE, Gains, QuadParams, State
 
 #: the step counter is int32
 MAX_STEPS = 2**31 - 2
@@ -154,7 +154,7 @@ def validate_params(p: QuadParams):
     J = np.asarray(p.J, dtype=np.float64)
     if not np.all(np.isfinite(J)):
         raise ValueError(f"params.J has non-finite entries: {J}")
-    if not np.allclose(J, J.T, rtol=1e-6, atol=1e-9 * max(1.0, np.abs(J).max())):
+    if not np.all(np.abs(J - J.T) <= 1e-6 * np.abs(J).max()):  # relative: the rule of input_flags too
         raise ValueError(f"params.J (inertia) must be symmetric, got {J}")
     ev = np.linalg.eigvalsh(0.5 * (J + J.T))
     if ev.min() <= 0:
@@ -221,7 +221,8 @@ def validate_options(integrator: str, save_every: int, n_steps: int, motor_limit
 def input_flags(s: State, p: QuadParams, k: Gains | None = None):
     """Per-sample flags for inputs that are traced (batched), where Python cannot raise:
     FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS (m <= 0, J not SPD, d or c_tf zero, anything
-    non-finite), FLAG_BAD_GAINS (a gain not finite and > 0)."""
+    non-finite), FLAG_BAD_GAINS (a gain not finite and > 0), FLAG_NONFINITE (a non-finite
+    initial state: the sample is frozen from the start)."""
     dtype = s.x.dtype
     tol = rotation_tol(dtype)
     R = s.R
@@ -237,7 +238,10 @@ def input_flags(s: State, p: QuadParams, k: Gains | None = None):
     spd = sym & (m1 > 0) & (m2 > 0) & (m3 > 0)
     fin = jnp.all(jnp.isfinite(J)) & jnp.isfinite(p.m) & jnp.isfinite(p.d) & jnp.isfinite(p.c_tf) & jnp.isfinite(p.g)
     badp = ~(fin & spd & (p.m > 0) & (p.d != 0) & (p.c_tf != 0))
-    fl = jnp.where(badR, FLAG_BAD_INITIAL_R, 0) | jnp.where(badp, FLAG_BAD_PARAMS, 0)
+    fin_s = jnp.all(jnp.isfinite(s.x)) & jnp.all(jnp.isfinite(s.v)) & jnp.all(jnp.isfinite(s.omega)) & jnp.all(
+        jnp.isfinite(R))
+    fl = (jnp.where(badR, FLAG_BAD_INITIAL_R, 0) | jnp.where(badp, FLAG_BAD_PARAMS, 0)
+          | jnp.where(fin_s, 0, FLAG_NONFINITE))
     if k is not None:
         okk = jnp.asarray(True)
         for a in (k.kx, k.kv, k.kR, k.kOmega):

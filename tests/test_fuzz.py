@@ -30,7 +30,8 @@ through one module-level compiled function with fixed shapes, dtypes and static 
 Profiles: the default one runs the whole file in under 2 minutes on 2 cores
 (derandomized, so CI is reproducible); ``GEOQUAD_FUZZ=large`` runs >= 1e5 examples, random,
 by hand (``GEOQUAD_FUZZ_SCALE`` scales every count; ``GEOQUAD_FUZZ_SHRINK=1`` turns
-hypothesis's shrinking of a failure back on).  A summary (inputs tried, raised, flagged, silently non-finite, violations) is
+hypothesis's shrinking of a failure back on).  A summary (inputs tried, raised, flagged,
+silently non-finite, violations) is
 printed to stderr at the end of the module and written to ``$GEOQUAD_FUZZ_REPORT`` if set.
 """
 
@@ -74,7 +75,8 @@ _HEALTH = [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_
 # Shrinking a failure re-runs hundreds of examples (minutes for the compiled properties): off
 # unless GEOQUAD_FUZZ_SHRINK=1; every failure message carries its inputs (note() and the
 # assertion text), which is what a reproducer needs.
-_PHASES = tuple(Phase) if os.environ.get("GEOQUAD_FUZZ_SHRINK") == "1" else (Phase.explicit, Phase.reuse, Phase.generate)
+_PHASES = (tuple(Phase) if os.environ.get("GEOQUAD_FUZZ_SHRINK") == "1" else
+           (Phase.explicit, Phase.reuse, Phase.generate))
 # database=None: nothing is written into the checkout (.hypothesis/ is not ignored by git)
 settings.register_profile("geoquad-fuzz-default", deadline=None, suppress_health_check=_HEALTH, database=None,
                           derandomize=True, print_blob=True, phases=_PHASES)
@@ -1619,7 +1621,8 @@ def _batch_s0_shapes_dtypes_call(draw, kinds):
     kind = draw(st.sampled_from(kinds))
     if kind == "shape":
         f = draw(st.sampled_from(STATE_FIELDS))
-        shape = tuple(B if d == "B" else B + 1 if d == "B+1" else d for d in draw(st.sampled_from(BATCH_STATE_SHAPES[f])))
+        spec = draw(st.sampled_from(BATCH_STATE_SHAPES[f]))
+        shape = tuple(B if d == "B" else B + 1 if d == "B+1" else d for d in spec)
         if f == "R" and len(shape) >= 2 and shape[0] == shape[1] == 3 and shape[-1] != B:
             a = np.broadcast_to(np.eye(3).reshape(3, 3, *([1] * (len(shape) - 2))), shape).astype(dtype)
         else:

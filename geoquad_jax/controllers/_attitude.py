@@ -179,7 +179,8 @@ def attitude_control(s: State, ref: AttitudeRef, p: QuadParams, k: Gains, thrust
     M, eR, eOmega = attitude_moment(s.R, s.omega, ref.Rd, ref.Omegad, ref.Omegad_dot, p.J, k.kR, k.kOmega)
     f, flags, ex3, ev3 = attitude_thrust(s, ref, p, k, thrust)
     Rd = jnp.asarray(ref.Rd, s.x.dtype)
-    bad_Rd = ~(_so3.orthogonality_error(Rd) <= _RD_TOL)  # also catches a non-finite R_d
+    det = _so3.dot(Rd[:, 0], _so3.cross(Rd[:, 1], Rd[:, 2]))
+    bad_Rd = ~((_so3.orthogonality_error(Rd) <= _RD_TOL) & (jnp.abs(det - 1.0) <= _RD_TOL))  # (NaN: bad too)
     flags = flags | jnp.where(bad_Rd, FLAG_BAD_COMMAND, 0).astype(jnp.int32)
     if thrust.min_thrust is not None:
         f = jnp.maximum(f, jnp.asarray(thrust.min_thrust, f.dtype))
