@@ -228,15 +228,19 @@ def make_body(summary: Summary, *, dt: float, n_steps: int, integrator: str = "r
     else:
         on = (True, True, True, False, mb, pb, kb)
         vbody = batched(body, on, b.layout, b.min_fanout)
-        vm = lambda f, ax: jax.vmap(f, in_axes=tuple(-1 if a else None for a in ax), out_axes=-1)  # noqa: E731
-        vfinal = vm(final, (True, True, mb, pb, kb))
-        vinit = vm(summary.init, (True,))
-        vflags0 = vm(flags0, (True, pb, kb))
+        # the once-per-rollout pieces in the same layout (no materialization pass): element-wise
+        # over the batch, so a sample's result does not depend on the batch size or chunking
+        one = lambda f, ax: batched(f, ax, b.layout, 0)  # noqa: E731
+        vfinal = one(final, (True, True, mb, pb, kb))
+        vinit = one(summary.init, (True,))
+        vflags0 = one(flags0, (True, pb, kb))
 
         def vfinish(ss, fin, recs):  # the summary's finalize is single-vehicle too
             if recs is None:
-                return vm(lambda a, f: summary.finalize(a, f, None), (True, True))(ss, fin)
-            return vm(summary.finalize, (True, True, True))(ss, fin, recs)
+                return one(lambda a, f: summary.finalize(a, f, None), (True, True))(ss, fin)
+            # stored records (time first): concatenation only, so jax.vmap (the struct-of-arrays
+            # form would split every sample of every component into its own array)
+            return jax.vmap(summary.finalize, in_axes=-1, out_axes=-1)(ss, fin, recs)
 
     return vbody, vfinal, vinit, vflags0, vfinish
 

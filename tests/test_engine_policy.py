@@ -88,3 +88,28 @@ def test_simulate_under_outer_jit_and_grad():
                      .out.Psi.sum())
         assert np.isfinite(float(f(8.81)))
         assert np.isfinite(float(g(jnp.asarray(8.81))))
+
+
+_BITS_CHILD = r'''
+import numpy as np, jax
+from geoquad_jax import basin
+cfg = basin.BasinConfig(mode="position", n_samples=300, t_final=0.1, dt=2e-3, omega_max=10.0)
+a = basin.run_study(cfg, chunk_size=128, progress=False, devices=jax.local_devices()[:1]).data
+b = basin.run_study(cfg, chunk_size=300, progress=False, devices=jax.local_devices()[:2]).data
+bad = [k for k in a if not np.array_equal(a[k], b[k], equal_nan=True)]
+print("DEVICES", len(jax.local_devices()), "DIFFER", ",".join(bad) or "none")
+'''
+
+
+def test_basin_bit_identical_across_devices_and_chunk_sizes():
+    """The basin study's per-sample results (initial errors, summaries, final values) are
+    bitwise the same on 1 device with chunks of 128 and on 2 devices with one chunk of 300."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", _BITS_CHILD], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("DEVICES")][-1]
+    assert line == "DEVICES 2 DIFFER none", line

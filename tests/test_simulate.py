@@ -209,25 +209,38 @@ def test_position_mode_recovers_from_178_degrees():
 HOVER = gq.maneuvers.hover((0.5, -0.5, -1.0))
 
 
-def _loss(kvec, s0):
+def _loss(kvec, R, m, s0):
     k = gq.Gains(kx=kvec[0], kv=kvec[1], kR=kvec[2], kOmega=kvec[3])
-    tr = gq.simulate(s0, HOVER, P, k, dt=5e-3, t_final=1.0)
+    tr = gq.simulate(s0.replace(R=R), HOVER, P.replace(m=m), k, dt=5e-3, t_final=1.0)
     return jnp.mean(jnp.sum(tr.ex ** 2, axis=1)) + jnp.mean(tr.Psi)
 
 
+# one forward-mode Jacobian (4 gains, R, m) and one primal, compiled once for the two tests below
+JAC = jax.jit(jax.jacfwd(_loss, argnums=(0, 1, 2)))
+LOSS = jax.jit(_loss)
 S_TILT = gq.State(x=jnp.zeros(3), v=jnp.asarray([0.2, 0.0, 0.0]), R=so3.exp(jnp.asarray([0.9, -0.4, 0.2])), omega=jnp.zeros(3))
 K0 = jnp.asarray([16 * 4.34, 5.6 * 4.34, 8.81, 2.54])
+M0 = jnp.asarray(4.34)
 
 
 def test_grad_matches_central_differences():
-    # forward mode (4 gains); reverse mode is checked against it in the tuner's tests
-    g = jax.jacfwd(_loss)(K0, S_TILT)
-    f = jax.jit(_loss)
+    # forward mode (4 gains, and the mass); reverse mode is checked against it in the tuner's tests
+    g, _, gm = JAC(K0, S_TILT.R, M0, S_TILT)
     for i in range(4):
         h = 1e-5 * K0[i]
         e = jnp.zeros(4).at[i].set(h)
-        fd = (f(K0 + e, S_TILT) - f(K0 - e, S_TILT)) / (2 * h)
+        fd = (LOSS(K0 + e, S_TILT.R, M0, S_TILT) - LOSS(K0 - e, S_TILT.R, M0, S_TILT)) / (2 * h)
         assert abs(float(g[i] - fd)) <= 1e-6 * max(abs(float(fd)), 1e-8) + 1e-10, (i, g[i], fd)
+    h = 1e-5 * M0
+    fd = (LOSS(K0, S_TILT.R, M0 + h, S_TILT) - LOSS(K0, S_TILT.R, M0 - h, S_TILT)) / (2 * h)
+    assert abs(float(gm - fd)) <= 1e-6 * max(abs(float(fd)), 1e-8) + 1e-10, (gm, fd)
+
+
+def test_grad_wrt_state_and_params_finite_from_near_pi():
+    s = S_TILT.replace(R=so3.exp(jnp.asarray([0.0, 0.0, np.pi - 1e-3])))
+    gk, gR, gm = JAC(K0, s.R, M0, s)
+    assert np.all(np.isfinite(np.asarray(gR))) and np.isfinite(float(gm)) and np.all(np.isfinite(np.asarray(gk)))
+    assert float(jnp.abs(gm)) > 0
 
 
 def test_simulate_inside_a_user_jit_matches_top_level():
@@ -254,18 +267,6 @@ def test_no_recompilation_when_states_gains_params_change():
     tr = gq.simulate(s1, HOVER, p1, k1, dt=5e-3, t_final=1.0)
     assert compile_count() == n
     assert float(tr.state.x[0, 0]) == pytest.approx(1.0)
-
-
-def test_grad_wrt_state_and_params_finite_from_near_pi():
-    s = S_TILT.replace(R=so3.exp(jnp.asarray([0.0, 0.0, np.pi - 1e-3])))
-
-    def lp(R, m):
-        tr = gq.simulate(s.replace(R=R), HOVER, P.replace(m=m), K, dt=5e-3, t_final=1.0)
-        return jnp.mean(jnp.sum(tr.ex ** 2, axis=1)) + jnp.mean(tr.Psi)
-
-    gR, gm = jax.jacfwd(lp, argnums=(0, 1))(s.R, jnp.asarray(4.34))
-    assert np.all(np.isfinite(np.asarray(gR))) and np.isfinite(float(gm))
-    assert float(jnp.abs(gm)) > 0
 
 
 def test_vmap_over_states_gains_params_with_flags():

@@ -11,10 +11,16 @@ from geoquad_jax.controllers import attitude_errors
 
 rng = np.random.default_rng(0)
 
+# jitted batched maps: one compilation each instead of one per primitive of an eager vmap
+VEXP = jax.jit(jax.vmap(so3.exp))
+VLOG = jax.jit(jax.vmap(so3.log))
+VANGLE = jax.jit(jax.vmap(so3.rotation_angle))
+VPSI = jax.jit(jax.vmap(so3.psi))
+
 
 def rand_rot(n):
     keys = jax.random.split(jax.random.PRNGKey(1), n)
-    return jax.vmap(so3.random_rotation)(keys)
+    return jax.jit(jax.vmap(so3.random_rotation))(keys)
 
 
 def near_pi_rots(n):
@@ -22,7 +28,7 @@ def near_pi_rots(n):
     ax = rng.normal(size=(n, 3))
     ax /= np.linalg.norm(ax, axis=1, keepdims=True)
     ang = np.pi - 10.0 ** rng.uniform(-7, -3, size=n)
-    return jax.vmap(so3.exp)(jnp.asarray(ax * ang[:, None])), ax, ang
+    return VEXP(jnp.asarray(ax * ang[:, None])), ax, ang
 
 
 def test_hat_vee_and_A1_A2():
@@ -71,51 +77,51 @@ def test_random_rotation_is_rotation():
 def test_exp_log_roundtrip(scale):
     w = rng.normal(size=(50, 3))
     w = w / np.linalg.norm(w, axis=1, keepdims=True) * scale
-    R = jax.vmap(so3.exp)(jnp.asarray(w))
-    np.testing.assert_allclose(jax.vmap(so3.log)(R), w, atol=1e-12, rtol=1e-9)
+    R = VEXP(jnp.asarray(w))
+    np.testing.assert_allclose(VLOG(R), w, atol=1e-12, rtol=1e-9)
     # exp is orthogonal and matches the angle
-    np.testing.assert_allclose(jax.vmap(so3.rotation_angle)(R), scale, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(VANGLE(R), scale, rtol=1e-9, atol=1e-12)
 
 
 def test_log_near_pi_and_uniform():
     R, ax, ang = near_pi_rots(50)
-    w = np.asarray(jax.vmap(so3.log)(R))
+    w = np.asarray(VLOG(R))
     np.testing.assert_allclose(np.linalg.norm(w, axis=1), ang, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(jax.vmap(so3.exp)(jnp.asarray(w))), np.asarray(R), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(VEXP(jnp.asarray(w))), np.asarray(R), atol=1e-9)
     Ru = rand_rot(200)
-    wu = jax.vmap(so3.log)(Ru)
-    np.testing.assert_allclose(np.asarray(jax.vmap(so3.exp)(wu)), np.asarray(Ru), atol=1e-10)
+    wu = VLOG(Ru)
+    np.testing.assert_allclose(np.asarray(VEXP(wu)), np.asarray(Ru), atol=1e-10)
 
 
 def test_exp_derivatives_finite_at_zero():
     # Taylor-mode derivatives of exp(t w) at t = 0: hat(w), hat(w)^2 (exact)
     w = jnp.asarray([0.3, -0.2, 0.5])
-    d = gq.taylor(lambda t: so3.exp(t * w), 0.0, 3)
+    d = jax.jit(lambda t0: gq.taylor(lambda t: so3.exp(t * w), t0, 3))(0.0)
     W = np.asarray(so3.hat(w))
     np.testing.assert_allclose(d[1], W, atol=1e-12)
     np.testing.assert_allclose(d[2], W @ W, atol=1e-12)
     np.testing.assert_allclose(d[3], W @ W @ W, atol=1e-12)
-    g = jax.grad(lambda a: jnp.sum(so3.exp(a * w)))(0.0)
+    g = jax.jit(jax.grad(lambda a: jnp.sum(so3.exp(a * w))))(0.0)
     assert np.isfinite(g)
-    gl = jax.grad(lambda a: jnp.sum(so3.log(so3.exp(a * w))))(1e-12)
+    gl = jax.jit(jax.grad(lambda a: jnp.sum(so3.log(so3.exp(a * w)))))(1e-12)
     assert np.isfinite(gl)
 
 
 def test_psi_properties():
     Rs = rand_rot(100)
     Rd = rand_rot(101)[1:]
-    P = np.asarray(jax.vmap(so3.psi)(Rs, Rd))
+    P = np.asarray(VPSI(Rs, Rd))
     assert P.min() >= 0 and P.max() <= 2
     # Psi = 1 - cos(angle of Rd^T R)
     rel = jnp.einsum("nji,njk->nik", Rd, Rs)
-    ang = np.asarray(jax.vmap(so3.rotation_angle)(rel))
+    ang = np.asarray(VANGLE(rel))
     np.testing.assert_allclose(P, 1 - np.cos(ang), atol=1e-12)
     # left invariance Psi(Q R, Q Rd) = Psi(R, Rd), zero at R = Rd, 2 at rotations by pi
     Q = Rs[0]
     np.testing.assert_allclose(so3.psi(Q @ Rs[1], Q @ Rd[1]), so3.psi(Rs[1], Rd[1]), atol=1e-12)
     assert abs(float(so3.psi(Rs[3], Rs[3]))) < 1e-12
     Rpi, _, _ = near_pi_rots(5)
-    np.testing.assert_allclose(jax.vmap(lambda R: so3.psi(R, jnp.eye(3)))(Rpi), 2.0, atol=1e-6)
+    np.testing.assert_allclose(VPSI(Rpi, jnp.broadcast_to(jnp.eye(3), Rpi.shape)), 2.0, atol=1e-6)
 
 
 def test_eR_is_gradient_of_psi_eq7():

@@ -569,14 +569,20 @@ def make_chunk_fn(config: BasinConfig, layout: str = "soa", min_fanout: int | No
     batched (``layout="soa"``: struct-of-arrays; ``"vmap"``: plain ``jax.vmap``), the batch
     as the last axis of every leaf.
     """
-    from .._rollout import Batch, rollout
+    from .._rollout import Batch, batched, rollout
 
-    init = jax.vmap(_initial(config), in_axes=(-1, None, None), out_axes=-1)
+    cfg = config
+    skw = cfg.sampling_kwargs()
+    step = make_step(cfg.command, cfg.dt, cfg.integrator, cfg.motor_limit)
+    sample = jax.vmap(lambda i: _sampling.sample_one(jax.random.key(cfg.seed), i, **skw), in_axes=-1, out_axes=-1)
+    # the control at t = 0 in the rollout's layout: element-wise, independent of the batch size
+    control0 = batched(lambda s, p, k: step.sample(s, jnp.asarray(0, jnp.int32), p, k)[0], (True, False, False), layout, 0)
     summary = basin_summary(config)
     batch = Batch(layout=layout, min_fanout=2 if min_fanout is None else min_fanout)
 
     def fn(indices, p, k):
-        ic, out0 = init(indices, p, k)
+        ic = sample(indices)
+        out0 = control0(ic.state, p, k)
         summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
         return _results(ic, out0, summ, eN, nrm)
