@@ -220,15 +220,17 @@ _DEVICES_SCRIPT = textwrap.dedent(
     k = gq.Gains.paper(p, dtype=np.float32)
     man = gq.maneuvers.hover((0.5, -0.5, -1.0))  # position mode ("euler": the smallest program)
     runs = {}
-    for dev, chunk in ((1, 64), (1, 128), (1, 4096), (2, 64), (2, 4096)):
-        fin = simulate_batch(s0, man, p, k, 2e-3, 0.02, "euler", devices=dev, chunk_size=chunk)
-        runs[f"{dev}x{chunk}"] = [np.asarray(a) for a in jax.tree_util.tree_leaves(fin)]
+    for layout, configs in (("soa", ((1, 64), (1, 128), (1, 4096), (2, 64), (2, 4096))),
+                            ("vmap", ((1, 64), (1, 4096)))):
+        for dev, chunk in configs:
+            fin = simulate_batch(s0, man, p, k, 2e-3, 0.02, "euler", devices=dev, chunk_size=chunk, layout=layout)
+            runs[f"{layout}:{dev}x{chunk}"] = [np.asarray(a) for a in jax.tree_util.tree_leaves(fin)]
     eq = {f"{a}={b}": all(np.array_equal(x, y) for x, y in zip(runs[a], runs[b])) for a in runs for b in runs}
     rel = max(float(np.max(np.abs(x.astype(float) - y.astype(float))) / max(1.0, float(np.max(np.abs(y)))))
               for a in runs for b in runs for x, y in zip(runs[a], runs[b]))
     finite = all(np.all(np.isfinite(a)) for v in runs.values() for a in v if a.dtype.kind == "f")
     print("VERDICT " + json.dumps({"equal": eq, "maxrel": rel, "finite": finite,
-                                   "B": int(runs["1x64"][0].shape[-1])}))
+                                   "B": int(runs["soa:1x64"][0].shape[-1])}))
     """
 )
 
@@ -251,20 +253,20 @@ def devices_verdict():
     return v
 
 
-def test_device_count_and_chunks_64_128_are_bitwise_identical(devices_verdict):
+def test_device_count_and_chunk_sizes_are_bitwise_identical(devices_verdict):
+    """The default layout ("soa"): 1 vs 2 devices, chunk_size 64 / 128 / 4096, the same bits."""
     eq = devices_verdict["equal"]
-    assert eq["1x64=2x64"], eq  # 1 vs 2 devices, chunks of 64
-    assert eq["1x128=2x4096"], eq  # 1 device in chunks of 128 vs 2 devices with 100 (-> 128) each
-    assert eq["1x64=1x128"], eq  # chunk size 64 vs 128
-    # whatever the configuration, the results agree to float32 rounding
+    base = "soa:1x64"
+    for other in ("soa:1x128", "soa:1x4096", "soa:2x64", "soa:2x4096"):
+        assert eq[f"{base}={other}"], (other, eq)
+    # whatever the configuration or layout, the results agree to float32 rounding
     assert devices_verdict["maxrel"] < 1e-6
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "library bug (geoquad_jax/_parallel.py claim): on XLA:CPU the per-sample bits depend on the chunk "
-    "width: widths 64 and 128 agree, 192/256/320 round differently, 512 differently again (float32 and "
-    "float64), so chunk_size=4096 (one chunk of 256 for B=200) differs from chunk_size=64, and "
-    "devices=1 differs from devices=2 at the default chunk size"))
-def test_default_chunk_is_bitwise_identical_to_small_chunks_and_two_devices(devices_verdict):
+    "library bug: with layout='vmap' the per-sample bits depend on the chunk width on XLA:CPU (float32, "
+    "B=200: chunk_size=64 vs 4096, i.e. vector loops of 64 vs 256, differ by 4.6e-5 in some leaf), "
+    "contrary to geoquad_jax/_parallel.py and the simulate_batch docstring ('Results do not depend on it')"))
+def test_vmap_layout_chunk_sizes_are_bitwise_identical(devices_verdict):
     eq = devices_verdict["equal"]
-    assert eq["1x4096=1x64"] and eq["1x4096=2x4096"], eq
+    assert eq["vmap:1x64=vmap:1x4096"], eq
