@@ -27,19 +27,6 @@ from ._types import State
 __all__ = ["rk4", "rkmk4", "lie_euler", "INTEGRATORS"]
 
 
-#: materialize each stage derivative (lax.optimization_barrier): XLA:CPU then computes a
-#: stage once instead of re-computing it inside every consumer fusion (kept by the
-#: compiler options of ``_parallel.COMPILER_OPTIONS``; a no-op for the values)
-STAGE_BARRIERS = False
-
-
-def _stage(F, s, t):
-    d, out = F(s, t)
-    if STAGE_BARRIERS:
-        d = jax.lax.optimization_barrier(d)
-    return d, out
-
-
 def _lin(s: State, h, d, R=None):
     """s + h * d for the Euclidean parts; R given separately."""
     return State(x=s.x + h * d.x_dot, v=s.v + h * d.v_dot, R=s.R if R is None else R, omega=s.omega + h * d.omega_dot)
@@ -52,13 +39,13 @@ def rk4(F: Callable, s: State, t, dt):
     def Rdot(st, d):
         return _so3.mm(st.R, _so3.hat(d.Omega))
 
-    k1, out = _stage(F, s, t)
+    k1, out = F(s, t)
     s2 = _lin(s, h / 2, k1, s.R + (h / 2) * Rdot(s, k1))
-    k2, _ = _stage(F, s2, t + h / 2)
+    k2, _ = F(s2, t + h / 2)
     s3 = _lin(s, h / 2, k2, s.R + (h / 2) * Rdot(s2, k2))
-    k3, _ = _stage(F, s3, t + h / 2)
+    k3, _ = F(s3, t + h / 2)
     s4 = _lin(s, h, k3, s.R + h * Rdot(s3, k3))
-    k4, _ = _stage(F, s4, t + h)
+    k4, _ = F(s4, t + h)
     w = h / 6
     x = s.x + w * (k1.x_dot + 2 * k2.x_dot + 2 * k3.x_dot + k4.x_dot)
     v = s.v + w * (k1.v_dot + 2 * k2.v_dot + 2 * k3.v_dot + k4.v_dot)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
 import jax.numpy as jnp
 
 from .. import _so3
@@ -25,7 +24,6 @@ __all__ = ["position_control", "velocity_control", "translational_control", "Pos
            "FEEDFORWARD_KINDS"]
 
 FEEDFORWARD_KINDS = ("exact", "dropped")
-_CTRL_BARRIERS = [False]
 
 
 def _check_options(feedforward, heading_tol):
@@ -75,14 +73,10 @@ def translational_control(s: State, p: QuadParams, k: Gains, ex, ev, a_d, a_d1, 
         v_ddot = -(f_dot * b3 + f * b3_dot) / m
         ev_ddot = v_ddot - a_d1
         A_ddot = ((-k.kx * ev_dot - k.kv * ev_ddot) if track_position else (-k.kv * ev_ddot)) + m * a_d2
-        if _CTRL_BARRIERS[0]:
-            A, A_dot, A_ddot = jax.lax.optimization_barrier((A, A_dot, A_ddot))
         jets = (A_dot, A_ddot, b1d_dot, b1d_ddot)
     else:
         jets = None
     Rc, Omegac, Omegac_dot, flags = computed_attitude(A, b1d, s.R, m * g, heading_tol, jets=jets)
-    if _CTRL_BARRIERS[0]:
-        Rc, Omegac, Omegac_dot = jax.lax.optimization_barrier((Rc, Omegac, Omegac_dot))
     flags = flags | jnp.where(bad_b1d, FLAG_BAD_COMMAND, 0).astype(jnp.int32)
     M, eR, eOmega = attitude_moment(s.R, s.omega, Rc, Omegac, Omegac_dot, p.J, k.kR, k.kOmega)  # (20)-(21) / (39)-(40)
     out = ControlOutput(
