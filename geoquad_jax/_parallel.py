@@ -186,13 +186,15 @@ def run_batched(fn, key, batched_args: tuple, shared_args: tuple, *, chunk: int 
     if compile_only:
         return None
 
-    outs = []
-    for i, (dev, exe) in enumerate(zip(devs, exes)):
+    def run_on(i):
         share = jax.tree_util.tree_map(lambda a: a[..., i * per:(i + 1) * per], bargs)
-        args = jax.device_put((share, shared_args), dev)
-        outs.append(exe(*args[0], *args[1]))  # asynchronous: the devices run concurrently
+        args = jax.device_put((share, shared_args), devs[i])
+        return jax.block_until_ready(exes[i](*args[0], *args[1]))
+
     if n_dev == 1:
-        return trim(outs[0])
+        return trim(run_on(0))
+    with ThreadPoolExecutor(max_workers=n_dev) as ex:  # one thread per device: they run concurrently
+        outs = list(ex.map(run_on, range(n_dev)))
     outs = jax.device_get(outs)
     joined = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.concatenate(xs, axis=-1)), *outs)
     return trim(joined)
