@@ -270,7 +270,9 @@ def _prop1_probability(omega_max, kR, lam):
     return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(th)))
 
 
-@pytest.mark.parametrize("mode", list(MODE_CASES))
+@pytest.mark.parametrize(
+    "mode", [pytest.param(m, marks=[pytest.mark.slow] if m != "attitude" else []) for m in MODE_CASES]
+)
 def test_certified_samples_converge(mode):
     """What holds for any seed and sample count:
 
@@ -537,6 +539,7 @@ def test_bad_config_errors():
         B(gains=gq.Gains(kx=1.0, kv=1.0, kR=-1.0, kOmega=1.0))
 
 
+@pytest.mark.slow
 def test_two_processes_jax_distributed(reference, tmp_path):
     """Two local processes under jax.distributed.initialize (127.0.0.1) share one study:
     each takes the chunks i % 2 == rank; the gathered chunk files equal one process's."""

@@ -426,6 +426,7 @@ def _landed(temps):
     return " + ".join(sorted(kinds)) or "between writes"
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume(tmp_path):
     """Kill a running study (subprocess, SIGKILL) five times: once in a chunk write, once in
     the manifest write at the start of a resume, once in a manifest write after a chunk (the

@@ -30,6 +30,7 @@ def test_surrogate_gradient_matches_float64_finite_difference():
     assert np.any(np.asarray(thrusts) > cfg.motor_limit) or np.any(np.asarray(thrusts) < 0)
 
 
+@pytest.mark.slow
 def test_two_adam_steps_increase_the_training_surrogate():
     cfg = BT.BasinTaskConfig(motor_limit=15.0, t_final=1.5, dt=1e-2, n_train=8, n_val=2, iterations=2, lr=0.1)
     res = BT.tune_basin(cfg, progress=False, layout="vmap")

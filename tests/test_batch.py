@@ -104,7 +104,7 @@ def setup():
     bc = lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (B,))  # noqa: E731
     p = jax.tree_util.tree_map(bc, p1)
     k = jax.tree_util.tree_map(bc, k1).replace(kx=jnp.full((3, B), k1.kx))
-    ref_fn = _vmap_sim(man)
+    ref_fn = _vmap_sim(man, integrator="euler")  # the batching identities do not depend on the integrator
     s0 = _states(B, 0)
     return dict(man=man, p1=p1, k1=k1, p=p, k=k, s0=s0, ref_fn=ref_fn, ref=ref_fn(s0, p, k))
 
@@ -116,7 +116,7 @@ def test_trajectory_equals_vmap_simulate_and_no_recompilation(setup):
     S = setup
     man, B = S["man"], 3
     kw = dict(outputs="trajectory", params_batched=True, gains_batched=True, chunk_size=2)
-    tr = simulate_batch(S["s0"], man, S["p"], S["k"], DT, T, "rk4", **kw)
+    tr = simulate_batch(S["s0"], man, S["p"], S["k"], DT, T, "euler", **kw)
     assert isinstance(tr, gq.Trajectory)
     assert tr.state.R.shape == (25, 3, 3, 3)
     assert _max_rel(tr, S["ref"]) < 1e-10
@@ -126,7 +126,7 @@ def test_trajectory_equals_vmap_simulate_and_no_recompilation(setup):
     s1 = _states(B, 2)
     p1, k1 = _per_vehicle(B, 1)
     n_compiled = compile_count()
-    tr1 = simulate_batch(s1, man, p1, k1, DT, T, "rk4", **kw)
+    tr1 = simulate_batch(s1, man, p1, k1, DT, T, "euler", **kw)
     assert compile_count() == n_compiled
     ref1 = S["ref_fn"](s1, p1, k1)
     assert _max_rel(tr1, ref1) < 1e-10
@@ -284,6 +284,7 @@ def devices_verdict():
     return v
 
 
+@pytest.mark.slow
 def test_device_count_and_chunk_sizes_are_bitwise_identical(devices_verdict):
     """The default layout ("soa"): 1 vs 2 devices, chunk_size 64 / 128 / 4096, the same bits."""
     eq = devices_verdict["equal"]
@@ -302,6 +303,7 @@ def test_device_count_and_chunk_sizes_are_bitwise_identical(devices_verdict):
         "contrary to geoquad_jax/_parallel.py and the simulate_batch docstring ('Results do not depend on it')"
     ),
 )
+@pytest.mark.slow
 def test_vmap_layout_chunk_sizes_are_bitwise_identical(devices_verdict):
     eq = devices_verdict["equal"]
     assert eq["vmap:1x64=vmap:1x4096"], eq

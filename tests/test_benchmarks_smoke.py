@@ -7,6 +7,8 @@ import json
 import math
 import os
 
+import pytest
+
 from benchmarks.__main__ import main
 
 
@@ -24,6 +26,7 @@ def _numbers(obj):
             yield from _numbers(v)
 
 
+@pytest.mark.slow
 def test_tiny_suite_writes_finite_figures(tmp_path):
     out = tmp_path / "bench"
     assert main(["tiny", "--out", str(out)]) == 0

@@ -36,7 +36,7 @@ def _cumsum_summary():
 
 def test_soa_fallback_warns_and_matches_vmap():
     S = _batch()
-    kw = dict(dt=1e-2, n_steps=5)
+    kw = dict(dt=1e-2, n_steps=5, integrator="euler")  # the fallback does not depend on the integrator
     with pytest.warns(gq.SoAFallbackWarning, match="cumsum"):
         got = gq.rollout(gq.maneuvers.hover(), S, P, K, _cumsum_summary(), batch=gq.Batch(layout="soa"), **kw)
     ref = gq.rollout(gq.maneuvers.hover(), S, P, K, _cumsum_summary(), batch=gq.Batch(layout="vmap"), **kw)
@@ -67,17 +67,20 @@ def test_no_recompile_for_new_values_and_no_stale_program():
     S = _batch(1)
     hover = gq.maneuvers.hover()
     new = lambda i: (_batch(10 + i), P.replace(m=jnp.asarray(4.0 + i)), K.replace(kR=jnp.asarray(8.0 + i)))  # noqa: E731
-    f1 = gq.simulate_batch(*new(0)[:1], hover, *new(0)[1:], 1e-2, 0.05)  # warms the rollout and the eager casts
+    # Euler: what is cached does not depend on the integrator, and it compiles fastest
+    f1 = gq.simulate_batch(
+        *new(0)[:1], hover, *new(0)[1:], 1e-2, 0.05, "euler"
+    )  # warms the rollout and the eager casts
     args = new(1)
     n = compile_count()
-    f2 = gq.simulate_batch(args[0], hover, args[1], args[2], 1e-2, 0.05)
+    f2 = gq.simulate_batch(args[0], hover, args[1], args[2], 1e-2, 0.05, "euler")
     assert compile_count() == n, "new states, params or gains recompiled simulate_batch"
     assert not np.array_equal(np.asarray(f1.state.x), np.asarray(f2.state.x))
     # a new command built from a new callable, after the old one is gone: never the stale program
     x3 = []
     for h in (-1.0, -2.0):
         cmd = gq.PositionCommand(xd=lambda t, h=h: jnp.stack([0 * t, 0 * t, h + 0 * t]))
-        x3.append(np.asarray(gq.simulate_batch(S, cmd, P, K, 1e-2, 0.05).state.x[2]))
+        x3.append(np.asarray(gq.simulate_batch(S, cmd, P, K, 1e-2, 0.05, "euler").state.x[2]))
         del cmd
         gc.collect()
     # a higher target (x3d = -2, e3 down) asks for more thrust: every vehicle rises faster (x3 smaller)
@@ -105,6 +108,7 @@ print("DEVICES", len(jax.local_devices()), "DIFFER", ",".join(bad) or "none")
 """
 
 
+@pytest.mark.slow
 def test_basin_bit_identical_across_devices_and_chunk_sizes():
     """The basin study's per-sample results (initial errors, summaries, final values) are
     bitwise the same on 1 device with chunks of 128 and on 2 devices with one chunk of 300."""

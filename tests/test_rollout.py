@@ -162,6 +162,7 @@ def _loss_fn(remat):
     return jax.jit(jax.value_and_grad(loss))
 
 
+@pytest.mark.slow
 def test_remat_gives_the_same_value_and_gradient():
     k0 = jnp.asarray([16 * 4.34, 5.6 * 4.34, 8.81, 2.54])
     v0, g0 = _loss_fn(False)(k0, S_TILT)
@@ -205,14 +206,17 @@ def test_single_vehicle_equals_batch_soa_and_vmap():
     )
     summ = ex2_summary(DT)
     n = 60
+    eu = "euler"  # the batching identity does not depend on the integrator; Euler compiles fastest
 
-    single = jax.jit(lambda m, s, p, k: gq.rollout(m, s, p, k, summ, dt=DT, n_steps=n))
+    single = jax.jit(lambda m, s, p, k: gq.rollout(m, s, p, k, summ, dt=DT, n_steps=n, integrator=eu))
     i_th = lambda t, i: jax.tree_util.tree_map(lambda a: a[..., i], t)  # noqa: E731
     want = [single(i_th(manB, i), i_th(s0, i), i_th(pB, i), i_th(kB, i)) for i in range(B)]
     assert len({round(float(w["ie2"]), 6) for w in want}) == B  # three different vehicles
     for layout in ("soa", "vmap"):
         batch = gq.Batch(layout=layout, maneuver=True, params=True, gains=True)
-        got = jax.jit(lambda m, s, p, k: gq.rollout(m, s, p, k, summ, dt=DT, n_steps=n, batch=batch))(manB, s0, pB, kB)
+        got = jax.jit(lambda m, s, p, k: gq.rollout(m, s, p, k, summ, dt=DT, n_steps=n, integrator=eu, batch=batch))(
+            manB, s0, pB, kB
+        )
         assert got["recs"][1].shape == (n, 3, B)  # time first, batch last
         for i in range(B):
             _leaves_close(i_th(got, i), want[i], rtol=1e-10, atol=1e-12)

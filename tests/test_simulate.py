@@ -138,6 +138,7 @@ def test_section7_default_has_no_heading_degeneracy(section7):
     assert sin[mode != 0].min() > 0.2
 
 
+@pytest.mark.slow
 def test_section7_projected_variant_reports_the_heading_singularity():
     # the old reproduction ("projected" thrust, heading_tol 0.1): (c) starts ~5 m ahead of x_d(6) and
     # drives b3c through b1d = e1 at t ~ 6.08 s: the run must say so
@@ -219,7 +220,9 @@ HOVER = gq.maneuvers.hover((0.5, -0.5, -1.0))
 
 def _loss(kvec, R, m, s0):
     k = gq.Gains(kx=kvec[0], kv=kvec[1], kR=kvec[2], kOmega=kvec[3])
-    tr = gq.simulate(s0.replace(R=R), HOVER, P.replace(m=m), k, dt=5e-3, t_final=1.0)
+    # Euler: forward-mode vs central differences does not depend on the integrator (the tuner's
+    # tests do the same; RK4's gradient runs in the README and in the slow tier's remat test)
+    tr = gq.simulate(s0.replace(R=R), HOVER, P.replace(m=m), k, dt=5e-3, t_final=1.0, integrator="euler")
     return jnp.mean(jnp.sum(tr.ex**2, axis=1)) + jnp.mean(tr.Psi)
 
 

@@ -4,6 +4,8 @@ near-180 deg attitude, loss decrease, certified mode stays certified.
 Short horizons and the Euler integrator keep compile time low; the identities tested do not
 depend on the integrator."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +54,7 @@ def test_gradients_finite_from_near_180_degrees(task):
     assert np.all(np.abs(np.asarray(task["grad"])) > 0)
 
 
+@pytest.mark.slow
 def test_jacfwd_equals_jacrev(task):
     fr = L.make_task_loss(task["groups"], DT, L.Weights(), remat=True, integrator=INTEG)
     vr = jax.jit(L.make_value_and_grad(fr, "reverse"))
@@ -60,6 +63,7 @@ def test_jacfwd_equals_jacrev(task):
     np.testing.assert_allclose(np.asarray(grad), np.asarray(task["grad"]), rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_struct_of_arrays_loss_equals_vmap(task):
     """Groups are batched struct-of-arrays (the single-instance step transformed) or with jax.vmap;
     in float64 the loss, per-instance aux and forward-mode gradient of the two layouts agree.  The
@@ -127,6 +131,27 @@ def test_certified_mode_never_returns_negative_margin():
     assert res.config["start_scale"] > 1  # the paper's gains were moved into the certified set
 
 
+def test_cli_tune_refuses_bad_options_before_compiling(tmp_path, capsys):
+    """The tune CLI's error paths: a one-line usage error naming the option, exit 2, nothing
+    written (the end-to-end run is in the slow tier)."""
+    from geoquad_jax.cli import main
+
+    out = str(tmp_path / "tune")
+    for argv, what in (
+        (["--iterations", "0"], "iterations"),
+        (["--lr", "nan"], "--lr"),
+        (["--speed", "1e30"], "speed"),
+    ):
+        try:
+            rc = main(["tune", *argv, "--out", out])
+        except SystemExit as exc:  # argparse's usage errors
+            rc = exc.code
+        assert rc == 2, argv
+        assert what in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not os.path.exists(out) or not os.listdir(out)
+
+
+@pytest.mark.slow
 def test_cli_tune_writes_results_and_figures(tmp_path, capsys):
     """`geoquad tune` end to end on a tiny hover task (with the ES baseline): the tuned training
     loss is not above the initial one, the ES ran at the same rollout budget, files written."""
@@ -135,8 +160,6 @@ def test_cli_tune_writes_results_and_figures(tmp_path, capsys):
     from geoquad_jax.cli import main
 
     out = str(tmp_path / "tune")
-    with pytest.raises(SystemExit, match="iterations"):
-        main(["tune", "--iterations", "0", "--out", out])
     rc = main(
         [
             "tune",

@@ -352,6 +352,7 @@ def test_basin_with_a_vehicle_file(custom_vehicle, tmp_path, capsys):
     path, d = custom_vehicle
     out = tmp_path / "b"
     argv = ["basin", "--mode", "attitude", "--samples", "8", "--t-final", "0.2", "--dt", "0.05", "--chunk-size", "8"]
+    argv += ["--integrator", "euler"]  # what is recorded does not depend on the integrator
     argv += ["--host-devices", "1", "--no-progress", "--vehicle", path, "--kx", "0.5", "--format", "svg"]
     assert main(argv + ["--out", str(out)]) == 0
     man = json.load(open(out / "manifest.json"))
