@@ -9,6 +9,7 @@ Quick start::
     res = basin.run_study(cfg, out="basin_out")         # chunks + manifest in basin_out/
     print(res.summary_table())
     basin.plot_study(res, "basin_out")                   # PNG figures
+    atlas = basin.sweep(cfg, ["kR=1:30:20", "kOmega=0.5:8:20"], log=True, out="atlas_out")  # sweep.json, atlas.png
 """
 
 from ..certificates import REGIONS, certified_regions, prop1_omega_bound
@@ -31,6 +32,7 @@ from ._runner import (
     sample_trajectories,
 )
 from ._sampling import InitialConditions, haar_angle_cdf, sample_initial_conditions, sample_one, uniform_direction
+from ._sweep import AXES, SweepConfig, SweepResult, cell_summaries, grid_values, load_sweep, parse_grid, sweep
 from ._study import (
     BAD_SET_TOL,
     CLASS_NAMES,
@@ -88,4 +90,12 @@ __all__ = [  # what users need; the pieces below stay importable for tests and e
     "NONFINITE",
     "FELL",
     "BAD_SET_TOL",
+    "sweep",
+    "load_sweep",
+    "SweepConfig",
+    "SweepResult",
+    "parse_grid",
+    "grid_values",
+    "cell_summaries",
+    "AXES",
 ]

@@ -88,8 +88,13 @@ def binned_fraction(x, success, weight, edges, z=1.96):
     return frac, lo, hi, count
 
 
-def summarize(result, psi1=None, max_list: int = 20) -> dict:
-    """A dict of the study's statistics (see :func:`summary_table` for the printed form)."""
+_COMPUTE = "compute"
+
+
+def summarize(result, psi1=None, max_list: int = 20, gain_cert=_COMPUTE) -> dict:
+    """A dict of the study's statistics (see :func:`summary_table` for the printed form).
+    ``gain_cert``: the :func:`gain_certificate` entry if already computed (a sweep computes
+    its cells' in one batch)."""
     cfg = result.config
     d = result.data
     cls = np.asarray(d["cls"])
@@ -155,7 +160,7 @@ def summarize(result, psi1=None, max_list: int = 20) -> dict:
         "regions": reg,
         "psi1": cfg.psi1 if psi1 is None else psi1,
     }
-    out["gain_certificate"] = gain_certificate(result, out["psi1"])
+    out["gain_certificate"] = gain_certificate(result, out["psi1"]) if gain_cert is _COMPUTE else gain_cert
     t = getattr(result, "timing", None) or {}
     if t.get("run_s"):
         out["samples_per_s"] = t["samples"] / t["run_s"]

@@ -106,6 +106,20 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
     struct-of-arrays (:func:`geoquad_jax.basin.make_chunk_fn`).  ``padded`` = ``chunk_size``
     (padding is the runner's business).
     """
+    p, k = _study.cast_params(config)
+    fn = _study.make_chunk_fn(config)
+    # the program depends on neither N nor the values of params and gains (its arguments: new
+    # gains reuse it, as a sweep's cells do)
+    cfg_key = {k_: v for k_, v in config.to_dict().items() if k_ not in ("n_samples", "params", "gains")}
+    # the command's tree structure holds its callables (kept alive with the cache entry: no stale program)
+    key = ("basin", json.dumps(cfg_key, sort_keys=True), jax.tree_util.tree_structure(config.command))
+    return compile_program(fn, key, (p, k), config.dtype, chunk_size, devices, micro_batch)
+
+
+def compile_program(fn, key, shared: tuple, dtype: str, chunk_size: int, devices=None, micro_batch=None):
+    """``(run, chunk_size)`` for a chunk function ``fn(indices, *shared)`` (batch last) of a
+    study or a sweep, compiled now through ``_parallel.run_batched`` (``key``: the static
+    description of ``fn``); see :func:`compile_chunk`."""
     from .._parallel import resolve_devices, run_batched
 
     devs = resolve_devices(devices)
@@ -114,22 +128,17 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
         micro_batch = min(DEFAULT_MICRO, share) if devs[0].platform == "cpu" else share
     if isinstance(micro_batch, bool) or not isinstance(micro_batch, (int, np.integer)) or micro_batch <= 0:
         raise ValueError(f"micro_batch must be a positive integer or None, got {micro_batch!r}")
-    if config.dtype == "float64" and not jax.config.jax_enable_x64:
+    if dtype == "float64" and not jax.config.jax_enable_x64:
         raise ValueError("dtype='float64' needs jax_enable_x64 (jax.config.update('jax_enable_x64', True), or --x64)")
-    p, k = _study.cast_params(config)
-    fn = _study.make_chunk_fn(config)
-    cfg_key = {k_: v for k_, v in config.to_dict().items() if k_ != "n_samples"}  # the program does not depend on N
-    # the command's tree structure holds its callables (kept alive with the cache entry: no stale program)
-    key = ("basin", json.dumps(cfg_key, sort_keys=True), jax.tree_util.tree_structure(config.command))
     kw = dict(chunk=int(micro_batch), devices=devs)
 
     def run(indices):
         a = jnp.asarray(np.asarray(indices, np.int64).astype(np.int32))
-        out = jax.device_get(run_batched(fn, key, (a,), (p, k), **kw))
+        out = jax.device_get(run_batched(fn, key, (a,), shared, **kw))
         return {name: np.moveaxis(np.asarray(v), -1, 0) for name, v in out.items()}
 
     # compile now (run_study times it as compile_s)
-    run_batched(fn, key, (jnp.zeros(chunk_size, jnp.int32),), (p, k), compile_only=True, **kw)
+    run_batched(fn, key, (jnp.zeros(chunk_size, jnp.int32),), shared, compile_only=True, **kw)
     return run, chunk_size
 
 
@@ -349,8 +358,10 @@ def run_study(
     ``chunks`` (computed now), ``chunks_intact`` (kept from the folder) and ``chunks_bad``
     (found bad on resume, hence recomputed or still to do).
     """
-    if not isinstance(config, BasinConfig):
-        raise TypeError(f"config must be a BasinConfig, got {type(config).__name__}")
+    from ._sweep import SweepConfig
+
+    if not isinstance(config, (BasinConfig, SweepConfig)):
+        raise TypeError(f"config must be a BasinConfig (or a basin.SweepConfig), got {type(config).__name__}")
     _check_folder(out, "run_study")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size <= 0:
         raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -458,7 +469,10 @@ def run_study(
         todo = todo[: int(max_chunks)]
     if todo:
         t0 = time.perf_counter()
-        run, padded = compile_chunk(config, chunk_size, devices, micro_batch)
+        if isinstance(config, SweepConfig):  # one program for every cell (per rotor limit)
+            run, padded = config.compile_chunk(chunk_size, devices, micro_batch)
+        else:
+            run, padded = compile_chunk(config, chunk_size, devices, micro_batch)
         timing["compile_s"] = time.perf_counter() - t0
         bar = None
         if progress:
@@ -471,7 +485,7 @@ def run_study(
                 initial=n_done,
                 unit="sample",
                 unit_scale=True,
-                desc=f"basin {config.mode}",
+                desc=f"{'sweep' if isinstance(config, SweepConfig) else 'basin'} {config.mode}",
                 smoothing=0.1,
                 dynamic_ncols=True,
             )
@@ -505,7 +519,7 @@ def run_study(
                 bar.close()
     ordered = [parts[c] for c in sorted(parts)]
     result = StudyResult(config=config, data=_concat(ordered), manifest=manifest, timing=timing)
-    if out is not None and pc == 1 and result.n == config.n_samples:
+    if out is not None and pc == 1 and result.n == config.n_samples and isinstance(config, BasinConfig):
         from ._analysis import write_summary
 
         write_summary(result, out)
@@ -552,7 +566,10 @@ def load_study(out: str, command=None, allow_partial: bool = False) -> StudyResu
     if not ms:
         raise ValueError(f"no basin study manifest (manifest.json or manifest.pRofP.json) in {out!r}")
     cfg_dict, allowed, legacy = _store.check_agree(ms, out)
-    config = BasinConfig.from_dict(cfg_dict, command=command)  # checks a given command's fingerprint
+    from ._sweep import SweepConfig
+
+    kind = SweepConfig if cfg_dict.get("kind") == SweepConfig.KIND else BasinConfig
+    config = kind.from_dict(cfg_dict, command=command)  # checks a given command's fingerprint
     m0 = next(m for _, m in ms if m["config"] == cfg_dict)
     n_samples, chunk_size, n_chunks = m0["n_samples"], m0["chunk_size"], m0["n_chunks"]
     entries = _store.chunk_entries(ms)

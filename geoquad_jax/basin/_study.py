@@ -685,33 +685,59 @@ def make_sample_fn(config: BasinConfig):
     return fn
 
 
-def make_chunk_fn(config: BasinConfig, layout: str = "soa", min_fanout: int | None = None):
+def make_chunk_fn(
+    config: BasinConfig,
+    layout: str = "soa",
+    min_fanout: int | None = None,
+    cell_size: int | None = None,
+    params_batched: bool = False,
+    gains_batched: bool = False,
+):
     """``fn(indices int32[B], params, gains) -> dict`` of per-sample results with the sample
     axis LAST: the study's rollout for a batch (:func:`make_sample_fn` batched).
 
     The initial conditions are sampled per index (``jax.vmap``), then the rollout runs
     batched (``layout="soa"``: struct-of-arrays; ``"vmap"``: plain ``jax.vmap``), the batch
     as the last axis of every leaf.
+
+    ``cell_size`` (a sweep, :func:`geoquad_jax.basin.sweep`): global index ``i`` is sample
+    ``i % cell_size`` of cell ``i // cell_size`` (its initial condition that of sample
+    ``i % cell_size``: every cell sees the same ones), and ``params`` / ``gains`` hold one
+    vehicle per cell on their last axis where ``params_batched`` / ``gains_batched``
+    (gathered per sample; the rollout then batches them per vehicle).  The results then hold
+    ``index`` (global), ``cell`` and ``sample``.
     """
     from .._rollout import Batch, batched, rollout
 
     cfg = config
+    pb, kb = (bool(params_batched), bool(gains_batched)) if cell_size is not None else (False, False)
     skw = cfg.sampling_kwargs()
     step = make_step(cfg.command, cfg.dt, cfg.integrator, cfg.motor_limit)
     sample = jax.vmap(lambda i: _sampling.sample_one(jax.random.key(cfg.seed), i, **skw), in_axes=-1, out_axes=-1)
     # the control at t = 0 in the rollout's layout: element-wise, independent of the batch size
-    control0 = batched(
-        lambda s, p, k: step.sample(s, jnp.asarray(0, jnp.int32), p, k)[0], (True, False, False), layout, 0
-    )
+    control0 = batched(lambda s, p, k: step.sample(s, jnp.asarray(0, jnp.int32), p, k)[0], (True, pb, kb), layout, 0)
     summary = basin_summary(config)
-    batch = Batch(layout=layout) if min_fanout is None else Batch(layout=layout, min_fanout=min_fanout)
+    bkw = dict(layout=layout, params=pb, gains=kb)
+    batch = Batch(**bkw) if min_fanout is None else Batch(**bkw, min_fanout=min_fanout)
 
     def fn(indices, p, k):
-        ic = sample(indices)
+        sidx = indices
+        if cell_size is not None:
+            n_cells = jax.tree_util.tree_leaves(p if pb else k)[0].shape[-1] if (pb or kb) else None
+            cell = indices // cell_size
+            if n_cells is not None:  # (padding beyond the last cell is computed with it, then dropped)
+                cell = jnp.minimum(cell, n_cells - 1)
+            sidx = indices - cell * cell_size
+            take = lambda t: jax.tree_util.tree_map(lambda a: jnp.take(a, cell, axis=-1), t)  # noqa: E731
+            p, k = (take(p) if pb else p), (take(k) if kb else k)
+        ic = sample(sidx)
         out0 = control0(ic.state, p, k)
         summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
-        return _results(ic, out0, summ, eN, nrm)
+        res = _results(ic, out0, summ, eN, nrm)
+        if cell_size is not None:
+            res.update(index=indices, cell=cell, sample=sidx)
+        return res
 
     return fn
 
