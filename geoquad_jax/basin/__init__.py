@@ -32,7 +32,6 @@ from ._runner import (
     sample_trajectories,
 )
 from ._sampling import InitialConditions, haar_angle_cdf, sample_initial_conditions, sample_one, uniform_direction
-from ._sweep import AXES, SweepConfig, SweepResult, cell_summaries, grid_values, load_sweep, parse_grid, sweep
 from ._study import (
     BAD_SET_TOL,
     CLASS_NAMES,
@@ -53,6 +52,7 @@ from ._study import (
     summary_init,
     summary_update,
 )
+from ._sweep import AXES, SweepConfig, SweepResult, cell_summaries, grid_values, load_sweep, parse_grid, sweep
 
 
 def plot_study(result, out_dir, **kw):
