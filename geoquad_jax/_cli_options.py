@@ -8,6 +8,7 @@
                                  are the vehicle's own (its preset or file gains)
     --motor-limit F|none         rotor thrust limit [N] (default: the vehicle's; "none": no limit)
     --unscaled-gains (--no-mass) the paper's kx = 16, kv = 5.6 instead of 16 m, 5.6 m (where offered)
+    --mass M, --inertia J, --inertia-scale S   the vehicle's m and J overridden (gains not rescaled)
 
 and :func:`vehicle_from_args` turns them into pytrees and a record: ``(params, gains,
 motor_limit, record)`` (host copies, numpy float64; ``record`` is
@@ -84,6 +85,7 @@ def add_vehicle_options(parser, motor_limit: bool = True, unscaled: bool = False
             help="clip each rotor thrust to [0, F] N through the mixer of eq. (1) (default: the vehicle's own "
             "limit: none for paper, 10.52 N for fdcl, 0.159 N for crazyflie; 'none': no limit)",
         )
+    add_mass_inertia_options(g)
     if unscaled:
         g.add_argument(
             "--no-mass",
@@ -133,7 +135,70 @@ def vehicle_from_args(args, gain_defaults: dict | None = None):
         kw["motor_limit"] = None if ml == NO_LIMIT else ml
         given_by["motor_limit"] = "--motor-limit"
     v = vehicles.resolve(v, gains, given_by=given_by, **kw)
+    v = _apply_mass_inertia(args, v)
     return v.params, v.gains, v.motor_limit, v.record()
+
+
+def _inertia_value(s):
+    """J [kg m^2]: three numbers "J1,J2,J3" (a diagonal) or nine (a 3x3 matrix, row by row)."""
+    parts = str(s).split(",")
+    if len(parts) not in (3, 9):
+        raise argparse.ArgumentTypeError(f"expected 3 numbers (a diagonal) or 9 (a 3x3 matrix), got {s!r}")
+    vals = []
+    for t in parts:
+        try:
+            vals.append(float(t))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected numbers, got {s!r}") from None
+    return tuple(vals)
+
+
+def add_mass_inertia_options(g):
+    """--mass, --inertia, --inertia-scale: the vehicle's mass and inertia overridden (the gains
+    not given stay the vehicle's own: they are not rescaled), e.g. to re-run one cell of a
+    ``geoquad sweep`` over m or J_scale."""
+    g.add_argument("--mass", type=_positive, default=None, metavar="M", help="vehicle mass [kg] (default: the vehicle's)")
+    g.add_argument(
+        "--inertia",
+        type=_inertia_value,
+        default=None,
+        metavar="J1,J2,J3|J11,...,J33",
+        help="inertia [kg m^2], diagonal or 3x3 row by row (symmetric positive definite; default: the vehicle's)",
+    )
+    g.add_argument(
+        "--inertia-scale",
+        type=_positive,
+        default=None,
+        metavar="S",
+        help="the inertia times S (of --inertia if given, else the vehicle's; a sweep's J_scale)",
+    )
+
+
+def _apply_mass_inertia(args, v):
+    import numpy as np
+
+    from . import vehicles
+    from .cli import CLIError
+
+    m, J, s = (getattr(args, n, None) for n in ("mass", "inertia", "inertia_scale"))
+    if m is None and J is None and s is None:
+        return v
+    p, sources = v.params, dict(v.sources)
+    Jm = np.asarray(p.J, np.float64)
+    if J is not None:
+        a = np.asarray(J, np.float64)
+        try:
+            Jm = vehicles._inertia("--inertia", a if a.size == 3 else a.reshape(3, 3))
+        except ValueError as err:
+            raise CLIError(str(err).replace("--inertia: field 'J'", "--inertia")) from err
+        sources["J"] = "--inertia"
+    if s is not None:
+        Jm = s * Jm
+        sources["J"] = f"{sources.get('J', 'the vehicle')} x --inertia-scale {s:g}"
+    if m is not None:
+        sources["m"] = "--mass"
+    p = p.replace(m=np.asarray(m if m is not None else p.m, np.float64), J=Jm)
+    return v.replace(params=p, sources=sources)
 
 
 def vehicle_lines(record) -> list:

@@ -43,6 +43,7 @@ __all__ = [
 SUBCOMMANDS = [
     ("maneuver", "geoquad_jax._cli_maneuver"),
     ("basin", "geoquad_jax.basin._cli"),
+    ("sweep", "geoquad_jax.basin._cli_sweep"),
     ("certify", "geoquad_jax._cli_certify"),
     ("tune", "geoquad_tuning.cli"),
     ("falsify", "geoquad_jax._cli_falsify"),
@@ -251,6 +252,9 @@ def command_line(args: argparse.Namespace) -> str:
         elif act.nargs == 0:  # a flag
             if v:
                 words.append(act.option_strings[-1])
+        elif isinstance(act, argparse._AppendAction) and v is not None:  # a repeatable option: once per value
+            for x in v:
+                words += [act.option_strings[-1], str(x)]
         elif v is not None:
             vals = [repr(x) if isinstance(x, float) else str(x) for x in _as_list(v)]
             if act.nargs is None and isinstance(v, tuple):  # one word parsed into a tuple ("a,b,c": gains, formats)

@@ -3,6 +3,7 @@
     geoquad basin --mode attitude|position|velocity --samples N --t-final T --dt DT --out DIR
                   [--resume [--accept-command-change] | --overwrite] [--omega-max W] [--x64] [--seed S]
                   [--vehicle NAME|FILE.json] [--kx K --kv K --kR K --kOmega K] [--motor-limit FMAX|none]
+                  [--mass M] [--inertia J1,J2,J3] [--inertia-scale S]
                   [--chunk-size C] [--sampling haar|stratified] [--host-devices K] [--format png,pdf,svg]
 
 Defaults (attitude mode, 2048 samples, 4 s at dt = 2e-3) finish in about a minute on 2 CPU
@@ -66,17 +67,14 @@ def _split_address(s):
     return host, int(port)
 
 
-def add_parser(subparsers):
+def add_study_options(p, what: str = "study"):
+    """The options of a basin study that ``geoquad basin`` and ``geoquad sweep`` share (mode,
+    samples, horizon, sampling, tolerance level psi1, integrator, host devices, figures, the
+    vehicle / gains / rotor-limit group); :func:`study_config` reads them."""
     from .._cli_options import add_vehicle_options
     from .._integrators import INTEGRATORS
-    from ..cli import add_common, add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
+    from ..cli import add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
 
-    p = subparsers.add_parser(
-        "basin",
-        help="basin-of-attraction study (issue 3): sampled initial attitudes, classification, certified regions",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
     p.add_argument("--mode", choices=("attitude", "position", "velocity"), default="attitude")
     p.add_argument("--samples", type=positive_int, default=2048, help="number of initial conditions (default 2048)")
     p.add_argument(
@@ -86,15 +84,8 @@ def add_parser(subparsers):
     p.add_argument("--seed", type=_seed, default=0, help="in [0, 2**32) (default 0)")
     p.add_argument("--chunk-size", type=positive_int, default=1024, help="samples per compiled call (default 1024)")
     ex = p.add_mutually_exclusive_group()
-    ex.add_argument("--resume", action="store_true", help="continue the study in --out (skips finished chunks)")
-    ex.add_argument("--overwrite", action="store_true", help="replace a study already in --out")
-    p.add_argument(
-        "--accept-command-change",
-        action="store_true",
-        help="with --resume: accept a folder whose command fingerprint differs (what the command computes, e.g. "
-        "after a JAX or geoquad_jax upgrade changed its jaxpr) while everything else matches; its chunks are "
-        "kept, the rest computed with this command, and the manifest records which chunk ran which command",
-    )
+    ex.add_argument("--resume", action="store_true", help=f"continue the {what} in --out (skips finished chunks)")
+    ex.add_argument("--overwrite", action="store_true", help=f"replace a {what} already in --out")
     p.add_argument(
         "--omega-max", type=nonneg_float, default=20.0, help="||Omega(0)|| uniform on [0, W] rad/s (default 20)"
     )
@@ -115,6 +106,49 @@ def add_parser(subparsers):
     add_format(p)
     add_vehicle_options(p)
     p.add_argument("--no-progress", action="store_true")
+
+
+def study_config(args, params, gains, motor_limit, n_samples=None):
+    """The BasinConfig of :func:`add_study_options`' options (``n_samples``: default --samples)."""
+    from . import BasinConfig
+
+    return BasinConfig(
+        mode=args.mode,
+        n_samples=args.samples if n_samples is None else n_samples,
+        seed=args.seed,
+        t_final=args.t_final,
+        dt=args.dt,
+        integrator=args.integrator,
+        sampling=args.sampling,
+        n_strata=args.n_strata,
+        omega_max=args.omega_max,
+        x_radius=args.x_radius,
+        v_radius=args.v_radius,
+        motor_limit=motor_limit,
+        psi1=args.psi1,
+        params=params,
+        gains=gains,
+        dtype="float64" if args.x64 else "float32",
+    )
+
+
+def add_parser(subparsers):
+    from ..cli import add_common, nonneg_int, positive_float, positive_int
+
+    p = subparsers.add_parser(
+        "basin",
+        help="basin-of-attraction study (issue 3): sampled initial attitudes, classification, certified regions",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_study_options(p)
+    p.add_argument(
+        "--accept-command-change",
+        action="store_true",
+        help="with --resume: accept a folder whose command fingerprint differs (what the command computes, e.g. "
+        "after a JAX or geoquad_jax upgrade changed its jaxpr) while everything else matches; its chunks are "
+        "kept, the rest computed with this command, and the manifest records which chunk ran which command",
+    )
     d = p.add_argument_group("several processes (jax.distributed)")
     d.add_argument(
         "--coordinator",
@@ -324,26 +358,9 @@ def run(args) -> int:
 
     if args.coordinator:
         _connect_distributed(args)
-    from . import BasinConfig, plot_study, run_study
+    from . import plot_study, run_study
 
-    cfg = BasinConfig(
-        mode=args.mode,
-        n_samples=args.samples,
-        seed=args.seed,
-        t_final=args.t_final,
-        dt=args.dt,
-        integrator=args.integrator,
-        sampling=args.sampling,
-        n_strata=args.n_strata,
-        omega_max=args.omega_max,
-        x_radius=args.x_radius,
-        v_radius=args.v_radius,
-        motor_limit=motor_limit,
-        psi1=args.psi1,
-        params=params,
-        gains=gains,
-        dtype="float64" if args.x64 else "float32",
-    )
+    cfg = study_config(args, params, gains, motor_limit)
     print(
         f"geoquad basin: {cfg.mode} mode, {cfg.n_samples} samples, {cfg.n_steps} steps of {cfg.dt:g} s, "
         f"{cfg.dtype}, {jax.local_device_count()} local device(s), process "
