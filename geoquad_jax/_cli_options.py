@@ -157,7 +157,9 @@ def add_mass_inertia_options(g):
     """--mass, --inertia, --inertia-scale: the vehicle's mass and inertia overridden (the gains
     not given stay the vehicle's own: they are not rescaled), e.g. to re-run one cell of a
     ``geoquad sweep`` over m or J_scale."""
-    g.add_argument("--mass", type=_positive, default=None, metavar="M", help="vehicle mass [kg] (default: the vehicle's)")
+    g.add_argument(
+        "--mass", type=_positive, default=None, metavar="M", help="vehicle mass [kg] (default: the vehicle's)"
+    )
     g.add_argument(
         "--inertia",
         type=_inertia_value,

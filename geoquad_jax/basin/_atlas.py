@@ -64,8 +64,7 @@ def _title(doc, width=110) -> str:
     )
     lines = textwrap.wrap(head, width)
     if v.get("label"):
-        fixed = "; gains/values off the grid are the base vehicle's: "
-        lines += textwrap.wrap(fixed + describe(v), width)
+        lines += textwrap.wrap("off the grid: " + describe(v), width)
     return "\n".join(lines)
 
 
@@ -84,16 +83,25 @@ def _grids(doc):
     return frac.reshape(shape), cert.reshape(shape), certified.reshape(shape), fails.reshape(shape)
 
 
+def _log_axis(axis, set_scale, log: bool):
+    if not log:
+        return
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    set_scale("log")
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(ScalarFormatter())
+    axis.set_minor_formatter(NullFormatter())
+
+
 def _heatmap(ax, doc, frac, cert, certified, fails, cmap):
     xv, yv = doc["axes"][0]["values"], doc["axes"][1]["values"]
     # rows: the first axis on x, the second on y
     xlog, ylog = _is_geometric(xv), _is_geometric(yv)
     xe, ye = _edges(xv, xlog), _edges(yv, ylog)
     im = ax.pcolormesh(xe, ye, frac.T, cmap=cmap, vmin=0.0, vmax=1.0, shading="flat")
-    if xlog:
-        ax.set_xscale("log")
-    if ylog:
-        ax.set_yscale("log")
+    _log_axis(ax.xaxis, ax.set_xscale, xlog)
+    _log_axis(ax.yaxis, ax.set_yscale, ylog)
     X, Y = np.meshgrid(np.asarray(xv, float), np.asarray(yv, float), indexing="ij")
     if doc["mode"] == "attitude":
         if len(xv) > 1 and len(yv) > 1 and np.nanmax(cert) > np.nanmin(cert):
@@ -153,14 +161,15 @@ def plot_atlas(doc: dict, path: str, formats=("png",), dpi: int = 110) -> list:
     frac, cert, certified, fails = _grids(doc)
     cmap = plt.get_cmap("viridis")
     if len(shape) == 1:
-        fig, ax = plt.subplots(figsize=(8, 5))
+        fig, ax = plt.subplots(figsize=(8, 6))
         _curves(ax, doc, frac, certified, fails)
+        ncol, nrow = 1, 1
     else:
         rest = list(itertools.product(*[range(s) for s in shape[2:]]))
         shown = rest[:_MAX_PANELS]
         ncol = min(4, len(shown))
         nrow = -(-len(shown) // ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(6.4 * ncol, 5.2 * nrow), squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(8.0 * ncol, 6.4 * nrow), squeeze=False)
         im = None
         for k, r in enumerate(shown):
             ax = axes[k // ncol][k % ncol]
@@ -179,12 +188,16 @@ def plot_atlas(doc: dict, path: str, formats=("png",), dpi: int = 110) -> list:
                 ax.legend(loc="best", fontsize=8, framealpha=0.8)
         for k in range(len(shown), nrow * ncol):
             axes[k // ncol][k % ncol].axis("off")
+        fig.subplots_adjust(top=0.86 if nrow == 1 else 0.92, bottom=0.15 if nrow == 1 else 0.08)
         cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.9)
         cb.set_label("converged fraction")
         if len(rest) > len(shown):
             fig.text(0.01, 0.01, f"first {len(shown)} of {len(rest)} panels shown (see sweep.json)", fontsize=8)
-    fig.suptitle(_title(doc), fontsize=9)
-    fig.text(0.01, 0.005, _legend_note(doc), fontsize=7.5)
+    width = 95 * ncol
+    fig.suptitle(_title(doc, width), fontsize=9)
+    if len(shape) == 1:
+        fig.subplots_adjust(top=0.86, bottom=0.15)
+    fig.text(0.01, 0.01, "\n".join(textwrap.wrap(_legend_note(doc), int(width * 1.15))), fontsize=7.5)
     out = save_figure(fig, path, formats=formats, dpi=dpi)
     plt.close(fig)
     return out
@@ -202,8 +215,7 @@ def _curves(ax, doc, frac, certified, fails):
         f = np.asarray([c["fractions"].get(name, 0.0) for c in cells], float)
         if np.any(f > 0):
             ax.plot(x, f, ".--", color=f"C{i + 1}", lw=1, label=name)
-    if _is_geometric(x):
-        ax.set_xscale("log")
+    _log_axis(ax.xaxis, ax.set_xscale, _is_geometric(x))
     if doc["mode"] == "attitude":
         mass = np.asarray([c["regions"]["prop1"]["certified_mass"] for c in cells], float)
         ax.plot(x, mass, ":", color="k", lw=1, label="inside Prop. 1 region (eq. 13)")
