@@ -125,25 +125,20 @@ def run(args) -> int:
     )
     for line in vehicle_lines(vrec):
         print(f"  {line}", file=sys.stderr)
-    try:
-        res = sweep(
-            base,
-            cfg.axes,
-            args.out,
-            resume=args.resume,
-            overwrite=args.overwrite,
-            chunk_size=args.chunk_size,
-            progress=not args.no_progress,
-            vehicle=vrec,
-            marks=marks,
-            plots=not args.no_plots,
-            formats=args.format,
-            command_line=command_line(args),
-        )
-    except ValueError as err:
-        if "refusing to resume" in str(err) or "already holds" in str(err):
-            raise CLIError(str(err)) from None
-        raise
+    res = sweep(
+        base,
+        cfg.axes,
+        args.out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        chunk_size=args.chunk_size,
+        progress=not args.no_progress,
+        vehicle=vrec,
+        marks=marks,
+        plots=not args.no_plots,
+        formats=args.format,
+        command_line=command_line(args),
+    )
     t = res.study.timing
     if t.get("samples"):
         print(
