@@ -35,7 +35,8 @@ def swept(base, tmp_path_factory):
 
 
 def _cell(res, c):
-    return {k: np.asarray(v)[c * N : (c + 1) * N] for k, v in res.study.data.items()}
+    n = res.config.samples_per_cell
+    return {k: np.asarray(v)[c * n : (c + 1) * n] for k, v in res.study.data.items()}
 
 
 def test_every_cell_is_the_basin_study_of_its_gains(swept):
@@ -229,6 +230,12 @@ def test_mass_inertia_options():
 
 # ------------------------------------------------------------------------------ slow tier
 
+EXACT = ("cls", "last_bad", "theta0", "axis0", "omega0")
+
+
+def _close(a, b, err_msg=""):
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12, err_msg=err_msg)
+
 
 @pytest.mark.slow
 def test_vehicle_and_rotor_limit_axes_match_run_study(base, tmp_path, capsys):
@@ -239,8 +246,9 @@ def test_vehicle_and_rotor_limit_axes_match_run_study(base, tmp_path, capsys):
     assert os.path.exists(os.path.join(out, "atlas.svg"))
     for c in range(res.config.n_cells):
         one = basin.run_study(res.config.cell_config(c), progress=False)
-        for k in FIELDS:
-            np.testing.assert_array_equal(_cell(res, c)[k], one.data[k], err_msg=f"cell {c} {k}")
+        for k in FIELDS:  # per-vehicle params round in another order than shared ones: floats to rounding
+            same = np.testing.assert_array_equal if k in EXACT else _close
+            same(_cell(res, c)[k], one.data[k], err_msg=f"cell {c} {k}")
     c = 5
     v = res.config.cell_values(c)
     argv = ["basin", "--x64", "--mode", "attitude", "--samples", str(N), "--t-final", "4", "--dt", "0.01"]
@@ -254,20 +262,39 @@ def test_vehicle_and_rotor_limit_axes_match_run_study(base, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_position_certificates_against_certificates_py(tmp_path):
-    base = basin.BasinConfig(
-        mode="position", n_samples=32, t_final=2.0, dt=1e-2, integrator="euler", dtype="float64", v_radius=0.5
-    )
-    grid = (("kx", (20.0, 300.0)), ("kR", (8.81, 400.0)))
-    res = basin.sweep(base, grid, out=str(tmp_path / "pos"), chunk_size=64, progress=False)
+@pytest.mark.parametrize("mode", ["position", "velocity"])
+def test_gain_certificates_against_certificates_py(mode):
+    from geoquad_jax import Gains, QuadParams
+
+    p = QuadParams.paper(np.float64)
+    k = Gains.paper(p, dtype=np.float64)
+    big = Gains(*(1000.0 * np.asarray(getattr(k, n)) for n in ("kx", "kv", "kR", "kOmega")))
+    base = basin.BasinConfig(mode=mode, n_samples=4, dtype="float64", psi1=0.01, gains=big if mode == "position" else k)
+    axis = ("kOmega", (2.54, 2540.0)) if mode == "position" else ("kv", (24.304, 2.4304e4))
+    cfg = basin.SweepConfig(base, (axis, ("m", (4.34, 5.0))))
+    results = []
+    for c in range(cfg.n_cells):  # the certificates need a cell's config and its ||e_v(0)|| only
+        results.append(basin.StudyResult(config=cfg.cell_config(c), data={"ev0": np.full(4, 0.0 if c % 2 else 0.01)}))
     verdicts = set()
-    for c, cell in enumerate(res.cells):
-        r = basin._sweep._cell_result(res.config, res.study.data, c)
-        ref = gain_certificate(r, base.psi1)
-        assert cell["gain_certificate"]["certified"] == ref["certified"]
-        assert cell["gain_certificate"]["margin"] == pytest.approx(ref["margin"], rel=1e-9)
-        assert cell["gains_certified"] == {"prop3": ref["certified"]}
+    for r, got in zip(results, basin._sweep.gain_certificates(results, 0.01)):
+        ref = gain_certificate(r, 0.01)
+        assert got["certified"] == ref["certified"] and got["B"] == pytest.approx(ref["B"], rel=1e-12)
+        assert got["margin"] == pytest.approx(ref["margin"], rel=1e-9)
         verdicts.add(ref["certified"])
-    # one axis: curves with bands
-    one = basin.sweep(base, (("kv", (10.0, 24.3, 60.0)),), out=str(tmp_path / "one"), chunk_size=64, progress=False)
-    assert os.path.exists(os.path.join(str(tmp_path / "one"), "atlas.png")) and len(one.cells) == 3
+    assert verdicts == {True, False}
+
+
+@pytest.mark.slow
+def test_one_axis_position_atlas(tmp_path):
+    base = basin.BasinConfig(
+        mode="position", n_samples=32, t_final=2.0, dt=1e-2, integrator="euler", dtype="float64", x_radius=1.0
+    )
+    out = str(tmp_path / "one")
+    res = basin.sweep(base, ["kv=10,24.304,60"], out=out, chunk_size=64, progress=False, formats=("png", "pdf"))
+    assert [os.path.basename(p) for p in res.paths] == ["sweep.json", "atlas.png", "atlas.pdf"]
+    assert [c["gains_certified"] for c in res.cells] == [
+        {"prop3": c["gain_certificate"]["certified"]} for c in res.cells
+    ]
+    for c in range(3):
+        one = basin.run_study(res.config.cell_config(c), progress=False)
+        np.testing.assert_array_equal(_cell(res, c)["cls"], one.data["cls"])
