@@ -707,21 +707,35 @@ def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1):
     return res
 
 
-def load_sweep(out: str, command=None) -> SweepResult:
+def load_sweep(out: str, command=None, write: bool = False, formats=("png",)) -> SweepResult:
     """Read a sweep folder back (every chunk verified, as :func:`~geoquad_jax.basin.load_study`)
     and recompute its per-cell statistics; ``document``: the stored ``sweep.json`` if present
-    (else rebuilt)."""
+    (else rebuilt).  ``write``: (re)write ``sweep.json`` and the atlas from the chunks (e.g.
+    after a multi-process sweep, whose processes each return before the grid is complete)."""
     from ._runner import load_study
 
     study = load_study(out, command=command)
     cfg = study.config
     if not isinstance(cfg, SweepConfig):
         raise ValueError(f"{out!r} holds a basin study, not a sweep (load it with basin.load_study)")
-    res = SweepResult(config=cfg, study=study, cells=cell_summaries(cfg, study.data), document={})
+    res = SweepResult(config=cfg, study=study, cells=[], document={})
     path = os.path.join(out, SWEEP_FILE)
+    stored = None
     if os.path.exists(path):
         with open(path, encoding="utf-8") as f:
-            res.document = json.load(f)
-    else:
-        res.document = _document(cfg, res.cells, study.manifest.get("vehicle"), study, default_marks(cfg), None, None)
+            stored = json.load(f)
+    vehicle = study.manifest.get("vehicle")
+    marks = (stored or {}).get("marks") or default_marks(cfg)
+    cmd = (stored or {}).get("command_line")
+    res = _finish(res, vehicle, marks, None, False, formats, cmd, None)
+    if stored is not None and not write:
+        res.document = stored
+    elif write:
+        from .._jsonio import write_json
+        from ._atlas import plot_atlas
+
+        if stored is not None and "timing" in stored:  # the run's own timing (not the re-reading's)
+            res.document["timing"] = stored["timing"]
+        write_json(path, res.document)
+        res.paths = [path] + plot_atlas(res.document, os.path.join(out, ATLAS_FILE), formats=formats)
     return res
