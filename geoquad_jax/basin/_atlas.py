@@ -70,17 +70,26 @@ def _title(doc, width=110) -> str:
 
 def _grids(doc):
     shape = tuple(doc["shape"])
-    cells = doc["cells"]
+    cells = [_BLANK if c.get("missing") else c for c in doc["cells"]]  # (a partial sweep: blank cells)
     frac = np.asarray([np.nan if c["converged_fraction"] is None else c["converged_fraction"] for c in cells], float)
     key = _cert_key(doc)
     if doc["mode"] == "attitude":
-        cert = np.asarray([c["regions"]["prop1"]["certified_mass"] for c in cells], float)
+        cert = np.asarray([c["regions"].get("prop1", {}).get("certified_mass", np.nan) for c in cells], float)
     else:
         g = [c.get("gain_certificate") or {} for c in cells]
         cert = np.asarray([-np.inf if x.get("margin") is None else x["margin"] for x in g], float)
     certified = np.asarray([bool(c["gains_certified"].get(key)) for c in cells])
-    fails = np.asarray([any(r["n_certified_failing"] > 0 for r in c["regions"].values()) for c in cells])
+    fails = np.asarray([any(r["n_certified_diverged_or_nonfinite"] > 0 for r in c["regions"].values()) for c in cells])
     return frac.reshape(shape), cert.reshape(shape), certified.reshape(shape), fails.reshape(shape)
+
+
+_BLANK = {
+    "converged_fraction": None,
+    "converged_fraction_wilson": [np.nan, np.nan],
+    "fractions": {},
+    "gains_certified": {},
+    "regions": {},
+}
 
 
 def _log_axis(axis, set_scale, log: bool):
@@ -139,7 +148,7 @@ def _legend_note(doc) -> str:
     else:
         p = "Prop. 3 (27)-(32)" if doc["mode"] == "position" else "Prop. 6 (46)-(48)"
         note = f"white line: {p} margin = 0; hatched: gains certified at psi1 = {doc['psi1']:g}"
-    note += "; x: a certified sample did not converge"
+    note += "; x: a sample that started in a certified region diverged, fell or went non-finite"
     if (doc.get("vehicle") or {}).get("motor_limit") is not None or any(
         a["name"] == "motor_limit" for a in doc["axes"]
     ):
@@ -194,7 +203,11 @@ def plot_atlas(doc: dict, path: str, formats=("png",), dpi: int = 110) -> list:
         if len(rest) > len(shown):
             fig.text(0.01, 0.01, f"first {len(shown)} of {len(rest)} panels shown (see sweep.json)", fontsize=8)
     width = 95 * ncol
-    fig.suptitle(_title(doc, width), fontsize=9)
+    missing = sum(bool(c.get("missing")) for c in doc["cells"])
+    title = _title(doc, width) + (
+        f"\nPARTIAL: {missing} of {doc['n_cells']} cells not computed yet (blank)" if missing else ""
+    )
+    fig.suptitle(title, fontsize=9)
     if len(shape) == 1:
         fig.subplots_adjust(top=0.86, bottom=0.15)
     fig.text(0.01, 0.01, "\n".join(textwrap.wrap(_legend_note(doc), int(width * 1.15))), fontsize=7.5)
@@ -206,7 +219,7 @@ def plot_atlas(doc: dict, path: str, formats=("png",), dpi: int = 110) -> list:
 def _curves(ax, doc, frac, certified, fails):
     a = doc["axes"][0]
     x = np.asarray(a["values"], float)
-    cells = doc["cells"]
+    cells = [_BLANK if c.get("missing") else c for c in doc["cells"]]
     lo = np.asarray([c["converged_fraction_wilson"][0] for c in cells], float)
     hi = np.asarray([c["converged_fraction_wilson"][1] for c in cells], float)
     ax.fill_between(x, lo, hi, color="C0", alpha=0.25, label="95% Wilson band")
@@ -217,7 +230,7 @@ def _curves(ax, doc, frac, certified, fails):
             ax.plot(x, f, ".--", color=f"C{i + 1}", lw=1, label=name)
     _log_axis(ax.xaxis, ax.set_xscale, _is_geometric(x))
     if doc["mode"] == "attitude":
-        mass = np.asarray([c["regions"]["prop1"]["certified_mass"] for c in cells], float)
+        mass = np.asarray([c["regions"].get("prop1", {}).get("certified_mass", np.nan) for c in cells], float)
         ax.plot(x, mass, ":", color="k", lw=1, label="inside Prop. 1 region (eq. 13)")
     elif certified.any():
         e = _edges(x, _is_geometric(x))
@@ -225,7 +238,7 @@ def _curves(ax, doc, frac, certified, fails):
             ax.axvspan(e[i], e[i + 1], color="0.85", zorder=0, lw=0)
         ax.plot([], [], "s", color="0.85", label="gains certified")
     if fails.any():
-        ax.plot(x[fails], frac[fails], "x", color="red", ms=7, ls="none", label="a certified sample failed")
+        ax.plot(x[fails], frac[fails], "x", color="red", ms=7, ls="none", label="a certified sample diverged or fell")
     for i, (label, vals) in enumerate((doc.get("marks") or {}).items()):
         if a["name"] in vals:
             ax.axvline(vals[a["name"]], color=f"C{5 + i}", ls="-.", lw=1.2, label=label)

@@ -398,7 +398,9 @@ def _cell_result(cfg: SweepConfig, data: dict, c: int):
     from ._runner import StudyResult
 
     n = cfg.samples_per_cell
-    d = {k: np.asarray(v)[c * n : (c + 1) * n] for k, v in data.items()}
+    idx = np.asarray(data["index"])
+    lo = int(np.searchsorted(idx, c * n))  # (data in global index order; a partial sweep holds some cells)
+    d = {k: np.asarray(v)[lo : lo + n] for k, v in data.items()}
     ccfg = cfg.cell_config(c)
     rec = record(ccfg.params, ccfg.gains, ccfg.motor_limit)
     return StudyResult(config=ccfg, data=d, manifest={"vehicle": rec})
@@ -470,22 +472,34 @@ def gain_certificates(results: list, psi1: float) -> list:
     return out
 
 
-def cell_summaries(cfg: SweepConfig, data: dict, psi1: float | None = None) -> list:
+def cell_summaries(cfg: SweepConfig, data: dict, psi1: float | None = None, partial: bool = False) -> list:
     """One dict per cell (cell order) from the sweep's per-sample ``data`` (global index order):
     :func:`~geoquad_jax.basin.summarize` of the cell's samples under the cell's config, reduced
-    to what ``sweep.json`` stores (see the module docstring)."""
+    to what ``sweep.json`` stores (see the module docstring).  ``partial``: data of an
+    unfinished sweep; the cells not all of whose samples are there are marked ``"missing"``."""
     from ..certificates import REGIONS
     from ._analysis import summarize, weighted_fraction
 
     n = cfg.samples_per_cell
-    idx = np.asarray(data.get("index", ()))
-    if len(idx) != cfg.n_samples or not np.array_equal(idx, np.arange(cfg.n_samples)):
-        raise ValueError(f"the sweep's data must hold every global index 0..{cfg.n_samples - 1} in order")
+    idx = np.asarray(data.get("index", ()), np.int64)
+    if partial:  # the cells whose every sample is present (the others: {"cell", "values", "missing": True})
+        if len(idx) and np.any(np.diff(idx) <= 0):
+            raise ValueError("the sweep's data must be in global index order")
+        counts = np.bincount(idx // n, minlength=cfg.n_cells) if len(idx) else np.zeros(cfg.n_cells, int)
+        present = [c for c in range(cfg.n_cells) if counts[c] == n]
+    else:
+        if len(idx) != cfg.n_samples or not np.array_equal(idx, np.arange(cfg.n_samples)):
+            raise ValueError(f"the sweep's data must hold every global index 0..{cfg.n_samples - 1} in order")
+        present = list(range(cfg.n_cells))
     psi1 = cfg.base.psi1 if psi1 is None else psi1
-    results = [_cell_result(cfg, data, c) for c in range(cfg.n_cells)]
-    certs = gain_certificates(results, psi1)
+    results = {c: _cell_result(cfg, data, c) for c in present}
+    certs = dict(zip(present, gain_certificates([results[c] for c in present], psi1)))
     out = []
-    for c, r in enumerate(results):
+    for c in range(cfg.n_cells):
+        if c not in results:
+            out.append({"cell": c, "indices": [c * n, (c + 1) * n - 1], "values": cfg.cell_values(c), "missing": True})
+            continue
+        r = results[c]
         s = summarize(r, psi1=psi1, gain_cert=certs[c])
         cls = np.asarray(r.data["cls"])
         w = np.asarray(r.data["weight"], float)
@@ -553,7 +567,8 @@ class SweepResult:
 
     def fraction_grid(self, key: str = "converged_fraction") -> np.ndarray:
         """A per-cell number as an array of the grid's shape."""
-        return np.asarray([c[key] for c in self.cells], float).reshape(self.config.shape)
+        vals = [np.nan if c.get("missing") or c[key] is None else c[key] for c in self.cells]
+        return np.asarray(vals, float).reshape(self.config.shape)
 
 
 def _document(cfg: SweepConfig, cells: list, vehicle: dict, study, marks: dict, command_line, psi1) -> dict:
@@ -690,11 +705,11 @@ def sweep(
     )
 
 
-def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1):
+def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1, partial=False):
     from .._jsonio import write_json
 
     cfg = res.config
-    res.cells = cell_summaries(cfg, res.study.data, psi1=psi1)
+    res.cells = cell_summaries(cfg, res.study.data, psi1=psi1, partial=partial)
     res.document = _document(cfg, res.cells, vehicle, res.study, marks, command_line, psi1)
     if out is not None:
         path = os.path.join(out, SWEEP_FILE)
@@ -707,14 +722,23 @@ def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1):
     return res
 
 
-def load_sweep(out: str, command=None, write: bool = False, formats=("png",)) -> SweepResult:
+def load_sweep(
+    out: str, command=None, write: bool = False, formats=("png",), allow_partial: bool = False
+) -> SweepResult:
     """Read a sweep folder back (every chunk verified, as :func:`~geoquad_jax.basin.load_study`)
     and recompute its per-cell statistics; ``document``: the stored ``sweep.json`` if present
     (else rebuilt).  ``write``: (re)write ``sweep.json`` and the atlas from the chunks (e.g.
-    after a multi-process sweep, whose processes each return before the grid is complete)."""
+    after a multi-process sweep, whose processes each return before the grid is complete).
+    ``allow_partial``: a sweep still running or interrupted (its finished cells; the others
+    ``"missing"`` in ``cells`` and blank on the atlas)."""
+    import warnings
+
     from ._runner import load_study
 
-    study = load_study(out, command=command)
+    with warnings.catch_warnings():
+        if allow_partial:
+            warnings.filterwarnings("ignore", message="load_study: .* bad chunk")
+        study = load_study(out, command=command, allow_partial=allow_partial)
     cfg = study.config
     if not isinstance(cfg, SweepConfig):
         raise ValueError(f"{out!r} holds a basin study, not a sweep (load it with basin.load_study)")
@@ -727,7 +751,7 @@ def load_sweep(out: str, command=None, write: bool = False, formats=("png",)) ->
     vehicle = study.manifest.get("vehicle")
     marks = (stored or {}).get("marks") or default_marks(cfg)
     cmd = (stored or {}).get("command_line")
-    res = _finish(res, vehicle, marks, None, False, formats, cmd, None)
+    res = _finish(res, vehicle, marks, None, False, formats, cmd, None, partial=allow_partial)
     if stored is not None and not write:
         res.document = stored
     elif write:

@@ -35,7 +35,7 @@ def nearest(doc, point):
     def dist(c):
         return sum(math.log(c["values"][n] / point[n]) ** 2 for n in names if n in point)
 
-    return min(doc["cells"], key=dist)
+    return min((c for c in doc["cells"] if not c.get("missing")), key=dist)
 
 
 def table(name):
@@ -52,7 +52,7 @@ def table(name):
         "t_conv p95 [s] | |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    ranked = sorted(doc["cells"], key=lambda c: -(c["converged_fraction"] or 0.0))
+    ranked = sorted((c for c in doc["cells"] if not c.get("missing")), key=lambda c: -(c["converged_fraction"] or 0.0))
     for i, c in enumerate(ranked[:5]):
         out.append(cell_row(doc, c, "best" if i == 0 else f"#{i + 1}"))
     out.append(cell_row(doc, ranked[-1], "worst"))
@@ -61,18 +61,20 @@ def table(name):
         where = ", ".join(f"{k} = {v:.4g}" for k, v in point.items())
         out.append(cell_row(doc, c, f"nearest to {label} ({where})"))
     key = {"attitude": "prop1", "position": "prop3", "velocity": "prop6"}[doc["mode"]]
-    cert = sum(bool(c["gains_certified"].get(key)) for c in doc["cells"])
-    fails = sum(any(r["n_certified_failing"] > 0 for r in c["regions"].values()) for c in doc["cells"])
+    cert = sum(bool(c.get("gains_certified", {}).get(key)) for c in doc["cells"])
+    cells = [c for c in doc["cells"] if not c.get("missing")]
+    slow = sum(any(r["n_certified_failing"] > 0 for r in c["regions"].values()) for c in cells)
+    hard = sum(any(r["n_certified_diverged_or_nonfinite"] > 0 for r in c["regions"].values()) for c in cells)
     out += [
         "",
         f"Cells whose gains {key} certifies: {cert} of {doc['n_cells']}; cells in which a sample that started in a "
-        f"certified region did not converge: {fails}.",
+        f"certified region did not converge by t_final: {slow}; in which one diverged, fell or went non-finite: {hard}.",
     ]
     if doc["mode"] == "attitude":
-        masses = [c["regions"]["prop1"]["certified_mass"] for c in doc["cells"]]
+        masses = [c["regions"]["prop1"]["certified_mass"] for c in cells]
         out.append(f"Fraction of the samples inside Prop. 1's region per cell: {min(masses):.3f} to {max(masses):.3f}.")
     else:
-        ms = [(c["gain_certificate"] or {}).get("margin") for c in doc["cells"]]
+        ms = [(c["gain_certificate"] or {}).get("margin") for c in cells]
         ms = [m for m in ms if m is not None]
         if ms:
             out.append(f"Prop. 3/6 margin over the grid: {min(ms):.3g} to {max(ms):.3g} (certified where > 0).")
