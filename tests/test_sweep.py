@@ -116,6 +116,9 @@ def test_resume_keeps_chunks_and_refuses_another_grid(swept, base, tmp_path):
     out = str(tmp_path / "resume")
     part = basin.sweep(base, GRID, out=out, chunk_size=64, progress=False, plots=False, max_chunks=1)
     assert part.cells == [] and not os.path.exists(os.path.join(out, "sweep.json"))
+    peek = basin.load_sweep(out, allow_partial=True)  # a sweep under way: its finished cells
+    assert [bool(c.get("missing")) for c in peek.cells] == [False, True, True, True]
+    assert to_json(peek.cells[0]) == to_json(res.cells[0])
     first = os.stat(os.path.join(out, "chunk_000000.npz"))
     full = basin.sweep(base, GRID, out=out, chunk_size=64, progress=False, plots=False, resume=True)
     assert full.study.timing["chunks_intact"] == 1 and full.study.timing["chunks"] == 2
