@@ -530,7 +530,6 @@ def cell_summaries(cfg: SweepConfig, data: dict, psi1: float | None = None, part
                 "indices": [c * n, (c + 1) * n - 1],
                 "values": cfg.cell_values(c),
                 "m": float(np.asarray(p.m)),
-                "J": np.asarray(p.J, float).tolist(),
                 "gains": _gain_record(k),
                 "motor_limit": r.config.motor_limit,
                 "n": s["n"],
@@ -546,6 +545,8 @@ def cell_summaries(cfg: SweepConfig, data: dict, psi1: float | None = None, part
                 "regions": regions,
             }
         )
+        if "J_scale" in cfg.names:  # (otherwise the base vehicle's, in the document's "vehicle")
+            out[-1]["J"] = np.asarray(p.J, float).tolist()
     return out
 
 
@@ -705,15 +706,30 @@ def sweep(
     )
 
 
-def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1, partial=False):
-    from .._jsonio import write_json
+def write_document(path: str, doc: dict):
+    """Write a sweep document as strict JSON (``geoquad_jax._jsonio.to_json``: non-finite numbers
+    null, named in ``nonfinite_values``), atomically, indented except ``cells``: one line per
+    cell (a 400-cell atlas stays a readable, diffable file)."""
+    from .._jsonio import to_json
+    from ._store import atomic_write
 
+    clean = to_json(doc)
+    cells = clean.pop("cells", [])
+    nonfinite = clean.pop("nonfinite_values")
+    head = json.dumps(clean, indent=2, allow_nan=False)
+    body = ",\n".join("    " + json.dumps(c, allow_nan=False) for c in cells)
+    text = f'{head[:-2]},\n  "cells": [\n{body}\n  ],\n  "nonfinite_values": {json.dumps(nonfinite)}\n}}\n'
+    json.loads(text)  # (it parses back)
+    atomic_write(path, text.encode())
+
+
+def _finish(res, vehicle, marks, out, plots, formats, command_line, psi1, partial=False):
     cfg = res.config
     res.cells = cell_summaries(cfg, res.study.data, psi1=psi1, partial=partial)
     res.document = _document(cfg, res.cells, vehicle, res.study, marks, command_line, psi1)
     if out is not None:
         path = os.path.join(out, SWEEP_FILE)
-        write_json(path, res.document)
+        write_document(path, res.document)
         res.paths.append(path)
         if plots:
             from ._atlas import plot_atlas
@@ -755,11 +771,10 @@ def load_sweep(
     if stored is not None and not write:
         res.document = stored
     elif write:
-        from .._jsonio import write_json
         from ._atlas import plot_atlas
 
         if stored is not None and "timing" in stored:  # the run's own timing (not the re-reading's)
             res.document["timing"] = stored["timing"]
-        write_json(path, res.document)
+        write_document(path, res.document)
         res.paths = [path] + plot_atlas(res.document, os.path.join(out, ATLAS_FILE), formats=formats)
     return res
