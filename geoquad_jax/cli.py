@@ -14,6 +14,7 @@ import importlib
 import json
 import math
 import os
+import shlex
 import sys
 import tempfile
 
@@ -260,7 +261,7 @@ def command_line(args: argparse.Namespace) -> str:
             if act.nargs is None and isinstance(v, tuple):  # one word parsed into a tuple ("a,b,c": gains, formats)
                 vals = [",".join(vals)]
             words += [act.option_strings[-1]] + vals
-    return " ".join(words)
+    return " ".join(shlex.quote(w) for w in words)  # (a value with a space, e.g. a --mark label, stays one word)
 
 
 def _as_list(v) -> list:

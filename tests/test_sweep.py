@@ -301,3 +301,16 @@ def test_one_axis_position_atlas(tmp_path):
     for c in range(3):
         one = basin.run_study(res.config.cell_config(c), progress=False)
         np.testing.assert_array_equal(_cell(res, c)["cls"], one.data["cls"])
+
+
+def test_sweep_command_line_round_trips():
+    import shlex
+
+    from geoquad_jax.cli import build_parser, command_line
+
+    argv = ["sweep", "--grid", "kR=1:30:20", "--grid", "kOmega=0.5,1", "--log", "--mark", "tuned gains:kR=7.1"]
+    args = build_parser().parse_args(argv + ["--kR", "1,2,3", "--mass", "5", "--out", "x"])
+    line = command_line(args)
+    assert line.count("--grid") == 2 and "'tuned gains:kR=7.1'" in line and "--out" not in line
+    again = build_parser().parse_args(shlex.split(line)[1:] + ["--out", "x"])
+    assert {k: v for k, v in vars(again).items() if k != "func"} == {k: v for k, v in vars(args).items() if k != "func"}
