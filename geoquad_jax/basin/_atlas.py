@@ -132,8 +132,8 @@ def _heatmap(ax, doc, frac, cert, certified, fails, cmap):
             ax.plot(
                 vals[names[0]],
                 vals[names[1]],
-                marker="**PDs"[i % 5] if i else "*",
-                ms=13,
+                marker="*oDsP"[i % 5],
+                ms=(15, 9, 7, 7, 7)[min(i, 4)],  # (later marks smaller: marks close together stay visible)
                 mec="black",
                 mfc=("white", "orange", "cyan", "magenta", "yellow")[i % 5],
                 ls="none",
