@@ -15,11 +15,42 @@ The full trajectory (:func:`trajectory_summary`), the final state (:func:`final_
 the basin study's per-sample summary and the tuner's loss integrand are summaries; none
 of them has a loop of its own.
 
-One policy for non-finite values, here and only here: when a step gives a non-finite
-state, the sample is **frozen** (its state is held at the last finite value for the rest
-of the horizon) and ``FLAG_NONFINITE`` is set in its flags from the next sample on; a
-summary's ``stop`` freezes it the same way.  Nothing non-finite reaches a summary's
-statistics or a saved trajectory.
+Checks per block
+----------------
+The steps are taken in **blocks of K steps** (``check_every``; default
+:func:`check_block`: the largest divisor of ``n_steps`` up to :data:`MAX_CHECK_EVERY`
+compatible with ``save_every``).  Inside a block the step runs without checks; at each
+block boundary, once:
+
+* the state at the block end is tested for finiteness (x, v, R, Omega) and for drift of R
+  from SO(3) (``orthogonality_error(R) > ROTATION_DRIFT_TOL`` raises FLAG_R_NOT_ROTATION);
+  a non-finite state raises FLAG_NONFINITE;
+* a sample whose flags hold FLAG_NONFINITE (raised by the test above or by the controller
+  or mixer during the block) or whose summary says ``stop`` is **frozen**: its state is set
+  back to the state at the start of the block (the last block boundary, a finite state)
+  and held there for the rest of the horizon (a frozen sample stays frozen: inside later
+  blocks its step result is discarded at every step, so every later sample repeats the
+  held state exactly, with the control output recomputed there at each time);
+* the summary state: where one of its floating leaves became non-finite during the block,
+  it is set back to its value at the block start (so nothing non-finite reaches a
+  summary's result); otherwise it keeps every update of the block;
+* saved records (``save_every``) of a sample frozen in this block, at the samples after
+  the block start, are replaced by the block-start sample: its state and control output
+  (FLAG_NONFINITE added for a non-finite freeze), with their own n, segment and mode.
+
+What differs from checks at every step (``check_every=1``, the exact per-step policy:
+the state held at the last finite state, resp. at the sample where ``stop`` turned true),
+only for a sample that goes non-finite or trips ``stop`` in the middle of a block:
+the state is held at the block start (up to K - 1 steps earlier) instead; flags raised by
+the block's steps after that point are kept; ``summary.update`` sees the steps of the
+block after that point (states that may be non-finite, with ``info.finite`` False from the
+failing step on; a summary that must ignore them freezes itself on ``info.finite`` or on its
+own state, as the basin study's summary does: its class, ``last_bad``, maxima and
+``stop_step`` are then those of per-step checks, only its final errors are taken at the
+held state).  For samples that stay finite and never stop, every value is the same as
+with ``check_every=1`` (bit for bit: the same operations in the same order,
+tests/test_blocks.py).  Non-finiteness that does not last until the block end (a NaN that
+becomes finite again within K steps) is not seen; NaN and Inf propagate through the step.
 
 Batching is applied to the single-vehicle step from outside, at one place
 (:func:`batched`): ``jax.vmap`` or the struct-of-arrays transformation of ``_soa.py``,
@@ -50,6 +81,8 @@ __all__ = [
     "SoAFallbackWarning",
     "rollout",
     "make_body",
+    "check_block",
+    "MAX_CHECK_EVERY",
     "batched",
     "trajectory_summary",
     "final_summary",
@@ -83,7 +116,7 @@ class Summary(NamedTuple):
     """What a rollout keeps: ``init(s0) -> S``, ``update(S, StepInfo) -> S``,
     ``finalize(S, StepInfo_final, records) -> result``; optional ``record(StepInfo) -> Y``
     (stored every ``save_every`` steps; ``records`` is None without it) and
-    ``stop(S) -> bool`` (freeze the sample from the next step on)."""
+    ``stop(S) -> bool`` (freeze the sample at the next block boundary: module docstring)."""
 
     init: Callable
     update: Callable
@@ -161,6 +194,38 @@ def _tree_where(c, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
 
 
+def _finite_tree(tree):
+    """All floating leaves of ``tree`` finite (a scalar bool; True for a tree without any)."""
+    ok = jnp.asarray(True)
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if jnp.issubdtype(jnp.result_type(leaf), jnp.inexact):
+            ok = ok & jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
+#: the longest block of steps between two checks (:func:`check_block`)
+MAX_CHECK_EVERY = 16
+
+
+def check_block(n_steps: int, save_every: int = 1, check_every: int | None = None) -> int:
+    """The block length K of a rollout: ``check_every`` if given (validated), else the
+    largest K <= :data:`MAX_CHECK_EVERY` that divides ``n_steps`` and is a multiple or a
+    divisor of ``save_every`` (pass ``save_every=1`` for a summary without records).
+    ``check_every=1`` checks at every step (the exact per-step freeze policy)."""
+
+    def fits(k):
+        return n_steps % k == 0 and (k % save_every == 0 or save_every % k == 0)
+
+    if check_every is None:
+        return max(k for k in range(1, min(MAX_CHECK_EVERY, n_steps) + 1) if fits(k))
+    if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 1 or not fits(check_every):
+        raise ValueError(
+            f"check_every must be a positive int dividing n_steps = {n_steps} and a multiple or a divisor of "
+            f"save_every = {save_every}, got {check_every!r}"
+        )
+    return check_every
+
+
 def rollout(
     maneuver,
     s0: State,
@@ -175,68 +240,100 @@ def rollout(
     save_every: int = 1,
     remat: bool = False,
     batch: Batch | None = None,
+    check_every: int | None = None,
 ):
     """Scan ``make_step(maneuver, dt, integrator, motor_limit)`` over ``n_steps`` steps from
     ``s0`` and return ``summary.finalize(...)`` (see the module docstring).
 
     Single vehicle when ``batch`` is None; otherwise the batch is the last axis (see
-    :class:`Batch`).  ``remat`` checkpoints the step (reverse-mode gradients then store one
-    carry per step).  Pure and traceable: jit, grad, jvp and vmap it from outside.
+    :class:`Batch`).  ``check_every``: the block length K of the finiteness / drift checks
+    and the freeze (:func:`check_block`; 1: at every step).  ``remat`` checkpoints the step
+    (reverse-mode gradients then store one carry per step).  Pure and traceable: jit, grad,
+    jvp and vmap it from outside.
     """
-    vbody, vfinal, vinit, vflags0, vfinish = make_body(
+    rec = summary.record is not None
+    se = int(save_every) if rec else 1
+    K = check_block(n_steps, se, check_every)
+    fast, vboundary, vrecord, vfinal, vinit, vflags0, vfinish = _pieces(
         summary, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit, batch=batch
     )
 
-    def scan_step(carry, n):
-        s, fl, ss = carry
-        s, fl, ss, rec = vbody(s, fl, ss, n, maneuver, params, gains)
-        return (s, fl, ss), rec
+    def inner(carry, n):  # one step, no checks (a held sample's step result is discarded)
+        s, fl, ss, hold = carry
+        s, fl, ss, parts = fast(s, fl, ss, hold, n, maneuver, params, gains)
+        return (s, fl, ss, hold), parts
 
     if remat:
-        scan_step = jax.checkpoint(scan_step)
-    carry = (s0, vflags0(s0, params, gains).astype(jnp.int32), vinit(s0))
-    if summary.record is None or save_every == 1:
-        carry, recs = lax.scan(scan_step, carry, jnp.arange(n_steps, dtype=jnp.int32))
-    else:
+        inner = jax.checkpoint(inner)
+    m = max(K // se, 1)  # saved samples per block
 
-        def block(c, n0):
-            c, rs = lax.scan(scan_step, c, n0 + jnp.arange(save_every, dtype=jnp.int32))
-            return c, jax.tree_util.tree_map(lambda a: a[0], rs)
+    def block(carry, n0):
+        s0b, _, ss0b, hold = carry
+        (s1, fl1, ss1, _), parts = lax.scan(inner, carry, n0 + jnp.arange(K, dtype=jnp.int32))
+        # materialized: the boundary never fuses into the step (so a sample's values do not depend on K)
+        s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
+        s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
+        if not rec:
+            return (s, fl, ss, frozen), None
+        recs = []
+        for j in range(m):  # the block's saved samples (j * se steps after its start)
+            st, out, idx, mode, ok = jax.tree_util.tree_map(lambda a, j=j: a[j * se], parts)
+            if j:  # a sample frozen in this block repeats the block-start sample from there on
+                st0, out0, _, _, ok0 = jax.tree_util.tree_map(lambda a: a[0], parts)
+                out0 = out0.replace(flags=out0.flags | jnp.where(nonfin, FLAG_NONFINITE, 0).astype(jnp.int32))
+                st, out = _tree_where(fix, (st0, out0), (st, out))
+                ok = jnp.where(fix, ok0 & ~nonfin, ok)
+            recs.append(vrecord(n0 + j * se, st, out, idx, mode, ok, params, gains))
+        return (s, fl, ss, frozen), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *recs)
 
-        carry, recs = lax.scan(block, carry, jnp.arange(n_steps // save_every, dtype=jnp.int32) * save_every)
-    sN, flN, ssN = carry
+    fl0 = vflags0(s0, params, gains).astype(jnp.int32)
+    carry = (s0, fl0, vinit(s0), (fl0 & FLAG_NONFINITE) != 0)
+    if K % se == 0:  # m saved samples per block
+        carry, recs = lax.scan(block, carry, jnp.arange(n_steps // K, dtype=jnp.int32) * K)
+        if rec:
+            recs = jax.tree_util.tree_map(lambda a: a.reshape((a.shape[0] * a.shape[1],) + a.shape[2:]), recs)
+    else:  # K divides se: one saved sample per se // K blocks
+
+        def group(c, n0):
+            c, rs = lax.scan(block, c, n0 + jnp.arange(se // K, dtype=jnp.int32) * K)
+            return c, jax.tree_util.tree_map(lambda a: a[0, 0], rs)
+
+        carry, recs = lax.scan(group, carry, jnp.arange(n_steps // se, dtype=jnp.int32) * se)
+    sN, flN, ssN, _ = carry
     return vfinish(ssN, vfinal(sN, flN, maneuver, params, gains), recs)
 
 
-def make_body(
-    summary: Summary, *, dt: float, n_steps: int, integrator: str = "rk4", motor_limit=None, batch: Batch | None = None
-):
-    """The pieces :func:`rollout` scans, batched as ``batch`` says: ``(body, final, init,
-    flags0, finish)`` with ``body(s, flags, summary_state, n, maneuver, p, k) -> (s, flags,
-    summary_state, record)`` one step with the freeze policy.  (Benchmarks compile ``body``
-    alone to measure one step.)"""
-    b = batch
-    mb, pb, kb = (b.maneuver, b.params, b.gains) if b is not None else (False, False, False)
+def _single_pieces(summary: Summary, dt, n_steps, integrator, motor_limit):
+    """The single-vehicle pieces of a rollout: ``fast`` (one step, no checks), ``boundary``
+    (the checks and the freeze at a block boundary), ``record_of``, ``final``, ``flags0``."""
 
-    def body(s, fl, ss, n, man, p, k):
+    def fast(s, fl, ss, hold, n, man, p, k):
         step = make_step(man, dt, integrator, motor_limit)
         s_next, out, idx, mode = step(s, n, p, k)
         fl = fl | out.flags
-        ok = finite_state(s_next)
-        info = StepInfo(n=n, state=s, out=out.replace(flags=fl), segment=idx, mode=mode, finite=ok, params=p, gains=k)
-        ss = summary.update(ss, info)
-        # what the step did to the state shows from the next sample on
-        drift = orthogonality_error(s_next.R) > ROTATION_DRIFT_TOL
+        ok = finite_state(s_next)  # for summaries that read info.finite (dead code otherwise)
+        out = out.replace(flags=fl)
+        ss = summary.update(ss, StepInfo(n=n, state=s, out=out, segment=idx, mode=mode, finite=ok, params=p, gains=k))
+        parts = (s, out, idx, mode, ok) if summary.record is not None else None
+        return _tree_where(hold, s, s_next), fl, ss, parts
+
+    def boundary(s0b, s1, fl, ss0b, ss1, hold):
+        ok = finite_state(s1)
+        drift = orthogonality_error(s1.R) > ROTATION_DRIFT_TOL
         fl = (
             fl
             | jnp.where(ok, 0, FLAG_NONFINITE).astype(jnp.int32)
             | jnp.where(drift, FLAG_R_NOT_ROTATION, 0).astype(jnp.int32)
         )
-        frozen = (fl & FLAG_NONFINITE) != 0
+        nonfin = (fl & FLAG_NONFINITE) != 0
+        frozen = hold | nonfin
         if summary.stop is not None:
-            frozen = frozen | summary.stop(ss)
-        rec = summary.record(info) if summary.record is not None else None
-        return _tree_where(frozen, s, s_next), fl, ss, rec
+            frozen = frozen | summary.stop(ss1)
+        ss = _tree_where(_finite_tree(ss1), ss1, ss0b)
+        return _tree_where(frozen, s0b, s1), fl, ss, frozen, frozen & ~hold, nonfin
+
+    def record_of(n, s, out, idx, mode, ok, p, k):
+        return summary.record(StepInfo(n=n, state=s, out=out, segment=idx, mode=mode, finite=ok, params=p, gains=k))
 
     def final(s, fl, man, p, k):
         step = make_step(man, dt, integrator, motor_limit)
@@ -257,28 +354,66 @@ def make_body(
     def flags0(s, p, k):
         return input_flags(s, p, k)
 
+    return fast, boundary, record_of, final, flags0
+
+
+def _pieces(summary: Summary, *, dt, n_steps, integrator="rk4", motor_limit=None, batch: Batch | None = None):
+    """The pieces :func:`rollout` scans, batched as ``batch`` says: ``(fast, boundary,
+    record, final, init, flags0, finish)``."""
+    fast, boundary, record_of, final, flags0 = _single_pieces(summary, dt, n_steps, integrator, motor_limit)
+
     def finish(ss, fin, recs):
         return summary.finalize(ss, fin, recs)
 
+    b = batch
     if b is None:
-        vbody, vfinal, vinit, vflags0, vfinish = body, final, summary.init, flags0, finish
-    else:
-        on = (True, True, True, False, mb, pb, kb)
-        vbody = batched(body, on, b.layout, b.min_fanout, b.dup_cost)
-        # the once-per-rollout pieces in the same layout (no materialization pass): element-wise
-        # over the batch, so a sample's result does not depend on the batch size or chunking
-        one = lambda f, ax: batched(f, ax, b.layout, 0)  # noqa: E731
-        vfinal = one(final, (True, True, mb, pb, kb))
-        vinit = one(summary.init, (True,))
-        vflags0 = one(flags0, (True, pb, kb))
+        return fast, boundary, record_of, final, summary.init, flags0, finish
+    mb, pb, kb = b.maneuver, b.params, b.gains
+    vfast = batched(fast, (True, True, True, True, False, mb, pb, kb), b.layout, b.min_fanout, b.dup_cost)
+    # the once-per-block and once-per-rollout pieces in the same layout (no materialization
+    # pass): element-wise over the batch, so a sample's result does not depend on the batch
+    # size or chunking
+    one = lambda f, ax: batched(f, ax, b.layout, 0)  # noqa: E731
+    vboundary = one(boundary, (True,) * 6)
+    vrecord = one(record_of, (False, True, True, True, True, True, pb, kb))
+    vfinal = one(final, (True, True, mb, pb, kb))
+    vinit = one(summary.init, (True,))
+    vflags0 = one(flags0, (True, pb, kb))
 
-        def vfinish(ss, fin, recs):  # the summary's finalize is single-vehicle too
-            if recs is None:
-                return one(lambda a, f: summary.finalize(a, f, None), (True, True))(ss, fin)
-            # stored records (time first): concatenation only, so jax.vmap (the struct-of-arrays
-            # form would split every sample of every component into its own array)
-            return jax.vmap(summary.finalize, in_axes=-1, out_axes=-1)(ss, fin, recs)
+    def vfinish(ss, fin, recs):  # the summary's finalize is single-vehicle too
+        if recs is None:
+            return one(lambda a, f: summary.finalize(a, f, None), (True, True))(ss, fin)
+        # stored records (time first): concatenation only, so jax.vmap (the struct-of-arrays
+        # form would split every sample of every component into its own array)
+        return jax.vmap(summary.finalize, in_axes=-1, out_axes=-1)(ss, fin, recs)
 
+    return vfast, vboundary, vrecord, vfinal, vinit, vflags0, vfinish
+
+
+def make_body(
+    summary: Summary, *, dt: float, n_steps: int, integrator: str = "rk4", motor_limit=None, batch: Batch | None = None
+):
+    """One step with the checks and the freeze of a block of one step (``check_every=1``),
+    batched as ``batch`` says: ``(body, final, init, flags0, finish)`` with ``body(s, flags,
+    summary_state, n, maneuver, p, k) -> (s, flags, summary_state, record)``.  (Benchmarks
+    compile ``body`` alone to measure one step; :func:`rollout` scans the same pieces.)"""
+    fast, boundary, record_of, final, flags0 = _single_pieces(summary, dt, n_steps, integrator, motor_limit)
+    hold_of = lambda fl: (fl & FLAG_NONFINITE) != 0  # noqa: E731  (frozen before: FLAG_NONFINITE is sticky)
+
+    def body(s, fl, ss, n, man, p, k):
+        hold = hold_of(fl)
+        s1, fl1, ss1, parts = fast(s, fl, ss, hold, n, man, p, k)
+        s, fl, ss, _, _, _ = boundary(s, s1, fl1, ss, ss1, hold)
+        rec = record_of(n, *parts, p, k) if parts is not None else None
+        return s, fl, ss, rec
+
+    _, _, _, vfinal, vinit, vflags0, vfinish = _pieces(
+        summary, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit, batch=batch
+    )
+    if batch is None:
+        return body, vfinal, vinit, vflags0, vfinish
+    b = batch
+    vbody = batched(body, (True, True, True, False, b.maneuver, b.params, b.gains), b.layout, b.min_fanout, b.dup_cost)
     return vbody, vfinal, vinit, vflags0, vfinish
 
 
