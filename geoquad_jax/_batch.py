@@ -14,7 +14,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import as_maneuver
 from ._parallel import DEFAULT_CHUNK, run_batched
-from ._rollout import LAYOUTS, Batch, final_summary, rollout, trajectory_summary
+from ._rollout import LAYOUTS, Batch, check_block, final_summary, rollout, trajectory_summary
 from ._simulate import check_commands, trajectory_from
 from ._soa import DEFAULT_DUP_COST, DEFAULT_MIN_FANOUT
 from ._types import ControlOutput, Gains, QuadParams, State
@@ -49,7 +49,7 @@ class BatchFinal:
     flags: object
 
 
-def _chunk_fn(dt, n_steps, integrator, save_every, motor_limit, outputs, batch: Batch):
+def _chunk_fn(dt, n_steps, integrator, save_every, motor_limit, outputs, batch: Batch, check_every=None):
     """The single-device, batch-last function of one chunk: ``(s0, [p], [k], maneuver, [p], [k]) -> result``."""
 
     def fn(*args):
@@ -72,6 +72,7 @@ def _chunk_fn(dt, n_steps, integrator, save_every, motor_limit, outputs, batch: 
             motor_limit=motor_limit,
             save_every=save_every,
             batch=batch,
+            check_every=check_every,
         )
         if outputs == "final":
             return BatchFinal(state=res.state, out=res.out, flags=res.out.flags)
@@ -117,6 +118,7 @@ def simulate_batch(
     layout: str = "soa",
     min_fanout: int = DEFAULT_MIN_FANOUT,
     dup_cost: int = DEFAULT_DUP_COST,
+    check_every: int | None = None,
 ):
     """Simulate a batch of vehicles at once: ``simulate`` with the batch as the LAST axis.
 
@@ -146,6 +148,8 @@ def simulate_batch(
       min_fanout, dup_cost: (``"soa"``) materialize intermediates used at least
         ``min_fanout`` times whose recomputation in each consumer would cost at least
         ``dup_cost`` operations (``min_fanout=0`` disables); speed knobs, not numerical ones.
+      check_every: as for ``simulate`` (the block length of the finiteness / drift checks and
+        the freeze; the values of a sample that stays finite do not depend on it).
 
     Recompiles only when a static argument (maneuver structure, dt, t_final, integrator,
     outputs, shapes, dtypes, chunking, devices) changes; new states, gains or params reuse
@@ -207,9 +211,10 @@ def simulate_batch(
     batch = Batch(
         layout=layout, params=bool(params_batched), gains=bool(gains_batched), min_fanout=min_fanout, dup_cost=dup_cost
     )
+    check_every = check_block(n_steps, save_every if outputs == "trajectory" else 1, check_every)
     check_commands(maneuver)
-    fn = _chunk_fn(float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
-    key = ("simulate_batch", float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch)
+    fn = _chunk_fn(float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch, check_every)
+    key = ("simulate_batch", float(dt), n_steps, integrator, save_every, motor_limit, outputs, batch, check_every)
     bargs = (s0,) + ((params,) if batch.params else ()) + ((gains,) if batch.gains else ())
     sargs = (maneuver,) + (() if batch.params else (params,)) + (() if batch.gains else (gains,))
     return run_batched(fn, key, bargs, sargs, chunk=chunk_size, devices=devices)

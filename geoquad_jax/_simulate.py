@@ -17,7 +17,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import Maneuver, as_maneuver
 from ._parallel import top_level_jit
-from ._rollout import rollout, trajectory_summary
+from ._rollout import check_block, rollout, trajectory_summary
 from ._step import closed_loop, make_step
 from ._types import ControlOutput, Gains, QuadParams, State, _pytree
 from ._validate import (
@@ -87,7 +87,7 @@ def trajectory_from(result, dt: float, dtype) -> Trajectory:
     return Trajectory(t=n.astype(dtype) * jnp.asarray(dt, dtype), state=states, mode=modes, segment=segs, out=outs)
 
 
-def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit):
+def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, check_every=None):
     res = rollout(
         maneuver,
         s0,
@@ -99,11 +99,14 @@ def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_
         integrator=integrator,
         motor_limit=motor_limit,
         save_every=save_every,
+        check_every=check_every,
     )
     return trajectory_from(res, dt, s0.x.dtype)
 
 
-_simulate = top_level_jit(_simulate, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"))
+_simulate = top_level_jit(
+    _simulate, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "check_every")
+)
 
 
 _REF_SHAPES = {
@@ -177,6 +180,7 @@ def simulate(
     integrator: str = "rk4",
     save_every: int = 1,
     motor_limit: float | None = None,
+    check_every: int | None = None,
 ) -> Trajectory:
     """Simulate the closed loop of one vehicle from ``s0`` under ``maneuver``.
 
@@ -188,6 +192,9 @@ def simulate(
       integrator: a key of ``INTEGRATORS`` (``"rk4"``, ``"rkmk4"``, ``"euler"``).
       save_every: keep every ``save_every``-th sample (must divide the number of steps).
       motor_limit: if given, each rotor thrust of eq. (1) is clipped to ``[0, motor_limit]``.
+      check_every: the finiteness / SO(3)-drift checks and the freeze run once per block of
+        this many steps (default: :func:`geoquad_jax._rollout.check_block`; 1: at every step,
+        a non-finite sample then held at its last finite state; see docs/equations.md).
 
     Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` samples.  A trajectory
     larger than half the physical memory (``$GEOQUAD_MAX_OUTPUT_BYTES`` to change) is refused
@@ -208,6 +215,7 @@ def simulate(
     motor_limit = validate_options(integrator, save_every, n_steps, motor_limit)
     save_every = int(save_every)  # (a numpy integer is fine)
     validate_output_size(n_steps // save_every + 1, 1, dtype, "simulate")
+    check_every = check_block(n_steps, save_every, check_every)
     check_commands(maneuver)
     return _simulate(
         s0,
@@ -219,4 +227,5 @@ def simulate(
         integrator=integrator,
         save_every=save_every,
         motor_limit=motor_limit,
+        check_every=check_every,
     )

@@ -77,14 +77,15 @@ def test_summary_protocol_equals_the_trajectory(hover_traj):
 
 
 def test_nonfinite_freeze_policy():
-    """float32, Omega(0) = 100 rad/s and dt = 0.05 s: RK4 overflows within a few steps.  Every saved
-    sample stays finite, the state is frozen at the last finite value, FLAG_NONFINITE is set from
-    the sample after the failing step on, and a summary never sees a non-finite state."""
+    """float32, Omega(0) = 100 rad/s and dt = 0.05 s: RK4 overflows within a few steps.  With checks
+    at every step (check_every=1): every saved sample stays finite, the state is frozen at the last
+    finite value, FLAG_NONFINITE is set from the sample after the failing step on, and a summary
+    never sees a non-finite state.  (Blocks of K > 1 steps: tests/test_blocks.py.)"""
     p32 = gq.QuadParams.paper(jnp.float32)
     k32 = gq.Gains.paper(p32, dtype=jnp.float32)
     s0 = gq.State.hover(dtype=jnp.float32).replace(omega=jnp.asarray([100.0, -100.0, 50.0], jnp.float32))
     dt, n = 0.05, 40
-    tr = gq.simulate(s0, HOVER, p32, k32, dt=dt, t_final=n * dt)
+    tr = gq.simulate(s0, HOVER, p32, k32, dt=dt, t_final=n * dt, check_every=1)
     assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(tr))
     bad = (np.asarray(tr.flags) & gq.FLAG_NONFINITE) != 0
     assert bad.any() and bad[-1]
@@ -109,7 +110,7 @@ def test_nonfinite_freeze_policy():
         finalize=lambda ss, fin, recs: (ss, recs),
         record=lambda info: (info.finite, jnp.all(jnp.isfinite(info.state.omega)), info.out.flags),
     )
-    mx, (fin, okstate, flags) = jax.jit(lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n))(s0)
+    mx, (fin, okstate, flags) = jax.jit(lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n, check_every=1))(s0)
     assert np.isfinite(float(mx)) and np.all(np.asarray(okstate))
     fin = np.asarray(fin)
     assert fin[: k - 1].all() and not fin[k - 1 :].any()
@@ -117,7 +118,8 @@ def test_nonfinite_freeze_policy():
 
 
 def test_stop_freezes_the_sample(hover_traj):
-    """A summary's stop() freezes the state from the next step on (without FLAG_NONFINITE)."""
+    """With checks at every step, a summary's stop() freezes the state from the next step on
+    (without FLAG_NONFINITE)."""
     tr = hover_traj
 
     def finalize(ss, fin, recs):
@@ -130,7 +132,7 @@ def test_stop_freezes_the_sample(hover_traj):
         record=lambda info: info.state.x,
         stop=lambda c: c >= 10,
     )
-    count, sN, flags, xs = jax.jit(lambda s: gq.rollout(HOVER, s, P, K, summ, dt=DT, n_steps=N))(S_TILT)
+    count, sN, flags, xs = jax.jit(lambda s: gq.rollout(HOVER, s, P, K, summ, dt=DT, n_steps=N, check_every=1))(S_TILT)
     assert int(count) == N  # the summary keeps being updated
     x = np.asarray(tr.state.x)
     # stop() turns true after the update of step 9: the state is held at sample 9 from then on
