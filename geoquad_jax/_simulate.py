@@ -39,9 +39,11 @@ class Trajectory:
     t: (N,);  state: State with leading axis N;  mode: (N,) int flight mode (0 attitude,
     1 position, 2 velocity);  segment: (N,) int active segment;  out: ControlOutput with
     leading axis N (the control applied from that sample on, and its diagnostics).
-    ``flags`` accumulates: sample n carries every flag raised at or before it.  A step that
-    gave a non-finite state freezes the sample (later samples repeat the last finite state)
-    and sets ``FLAG_NONFINITE`` from the next sample on.  (From ``simulate_batch`` every leaf
+    ``flags`` accumulates: sample n carries every flag raised at or before it.  A sample
+    that goes non-finite is frozen at the last finite block boundary (the checks run once per
+    block of ``check_every`` steps; later samples repeat that state, ``FLAG_NONFINITE`` set
+    from the sample after it; with ``check_every=1``: the last finite state, flagged from the
+    next sample on; see ``_rollout.py``).  (From ``simulate_batch`` every leaf
     has the batch as its last axis.)
     """
 
