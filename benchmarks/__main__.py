@@ -1,10 +1,16 @@
 """``python -m benchmarks all|quick|<name> [--out DIR]`` from the repository root.
 
 ``all`` (< 10 min here) regenerates benchmarks/RESULTS.md, results.json and
-rate_vs_batch.png; ``quick`` (< 1 min) runs a reduced set (what CI smoke-tests) and writes
-into --out (default: a ``quick/`` folder next to this file).  ``<name>`` runs one benchmark:
-throughput, prototype, devices, numpy, limits, gradient, compile, rotorpy, basin; ``report``
-re-renders RESULTS.md from the results.json in --out (default benchmarks/).
+rate_vs_batch.png; ``targets`` (~5 min) measures only the figures of the performance targets
+(simulate_batch against the prototype at B = 4096 and 65,536, the basin study's rollout
+against simulate_batch, float64 against float32, the gain gradient against the forward pass)
+into --out (default ``benchmarks/targets/``); ``quick`` (< 1 min) runs a reduced set (what CI
+smoke-tests) and writes into --out (default: a ``quick/`` folder next to this file).
+``<name>`` runs one benchmark: throughput, prototype, devices, numpy, limits, gradient,
+compile, rotorpy, basin; ``report`` re-renders RESULTS.md from the results.json in --out
+(default benchmarks/).  ``--prototype DIR``: the external speed prototype's folder (the
+``prototype`` benchmark is skipped without it).  Every run prints the CPU model, its vector
+width and the load average first, and RESULTS.md records them.
 """
 
 from __future__ import annotations
@@ -34,6 +40,24 @@ CONFIGS = {
         "rotorpy_steps": 20,
         "basin_n": 4096,
         "basin_t_final": 5.0,
+    },
+    # the figures of the performance targets only (issue 18), every ratio from one run
+    "targets": {
+        "batches": [],
+        "n_variants": 0,
+        "naive": False,
+        "steps": 100,
+        "repeats": 5,
+        "ref_batch": 4096,
+        "batches_2dev": [4096],
+        "f64_2dev": True,
+        "grad_batch": 256,
+        "grad_steps": 1000,
+        "grad_modes": ["forward", "jvp", "grad_ckpt"],
+        "basin_n": 4096,
+        "basin_t_final": 5.0,
+        "cost_variants": False,
+        "names": ["limits", "prototype", "throughput", "gradient", "basin"],
     },
     "quick": {
         "batches": [256, 4096],
@@ -221,6 +245,55 @@ def summary(results):
     return md_table(["what", "vehicle-steps/s", "ratio to ours", "note"], rows)
 
 
+def targets(results):
+    """The performance targets (issue 18) as measured in this run: ratio, target, met."""
+    from ._common import md_table
+
+    rows = []
+    pr = results.get("prototype")
+    if pr and not pr.get("skipped"):
+        for r in pr["rows"]:
+            rows.append(
+                (f"simulate_batch / prototype, B = {r['batch']}, f32, 2 dev", r["ratio"], ">= 1.0", r["ratio"] >= 1.0)
+            )
+    elif pr:
+        rows.append(("simulate_batch / prototype", None, ">= 1.0", f"not measured: {pr.get('reason')}"))
+    bs = results.get("basin")
+    if bs and "study_rollout_rate" in bs:
+        q = bs["study_rollout_rate"] / bs["simulate_batch_rate"]
+        rows.append(("basin study rollout / simulate_batch (same samples, compute only)", q, ">= 0.9", q >= 0.9))
+    thr = results.get("throughput")
+    if thr:
+        from .throughput import best
+
+        for dev in (2, 1):
+            kw = dict(devices=dev, mode="position", integrator="rk4", layout="soa", api="simulate_batch", batch=4096)
+            f32, f64 = best(thr, dtype="float32", **kw), best(thr, dtype="float64", **kw)
+            if f32 and f64:
+                q = f64["rate"] / f32["rate"]
+                rows.append((f"float64 / float32 simulate_batch, B = 4096, {dev} dev", q, ">= 0.5", q >= 0.5))
+                break
+    gr = results.get("gradient")
+    if gr:
+        for r in gr["rows"]:
+            if r["mode"] != "forward" and r.get("ratio_to_forward") is not None:
+                q = r["ratio_to_forward"]
+                rows.append(
+                    (
+                        f"gain gradient ({r['mode']}) / forward, B = {r['batch']}, {r['steps']} steps",
+                        q,
+                        "<= 4",
+                        q <= 4.0,
+                    )
+                )
+    if not rows:
+        return ""
+    return md_table(
+        ["what", "measured", "target", "met"],
+        [(a, b, c, "yes" if d is True else ("no" if d is False else d)) for a, b, c, d in rows],
+    )
+
+
 #: Crazyflow (utiasDSL/crazyflow, the closest JAX peer), as quoted in issue 9 from its README:
 #: 1.56e7 steps/s at 65,536 worlds on a 16-core AMD Ryzen 9 7950X CPU, a Mellinger controller
 #: without our exact feed-forward.  (The README versions we could read give a chart only.)
@@ -272,6 +345,12 @@ def per_core(results):
     )
 
 
+def _common_line(info):
+    from ._common import machine_line
+
+    return machine_line(info)
+
+
 def write_results(results, cfg_name, out, argv, machine=None):
     from geoquad_jax._jsonio import write_json
 
@@ -312,6 +391,9 @@ def write_results(results, cfg_name, out, argv, machine=None):
         "this machine is shared with other jobs).",
         "",
     ]
+    tg = targets(results)
+    if tg:
+        lines += ["## Performance targets (issue 18), this run", "", _common_line(info), "", tg, ""]
     s = summary(results)
     if s:
         lines += ["## Summary: ours vs NumPy vs RotorPy vs the machine's limit", "", s, ""]
@@ -348,11 +430,19 @@ def main(argv=None):
         print(json.dumps(_module(argv[1]).child(argv[2:])))
         return 0
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
-    ap.add_argument("what", choices=["all", "quick", "tiny", "report", *NAMES])
+    ap.add_argument("what", choices=["all", "targets", "quick", "tiny", "report", *NAMES])
     ap.add_argument(
         "--out", default=None, help="output folder (default: benchmarks/ for all, benchmarks/quick otherwise)"
     )
+    ap.add_argument(
+        "--prototype",
+        default=None,
+        metavar="DIR",
+        help="folder of the external speed prototype (its rollouts.py); default: $GEOQUAD_PROTOTYPE, else skipped",
+    )
     a = ap.parse_args(argv)
+    if a.prototype:
+        os.environ["GEOQUAD_PROTOTYPE"] = os.path.abspath(a.prototype)
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float32 runs use float32 arrays explicitly
@@ -372,7 +462,11 @@ def main(argv=None):
     cfg_name = a.what if a.what in CONFIGS else "all"
     cfg = CONFIGS[cfg_name]
     names = tuple(cfg.get("names", NAMES)) if a.what in CONFIGS else (a.what,)
-    out = a.out or (HERE if a.what == "all" else os.path.join(HERE, "quick" if a.what != "tiny" else "tiny"))
+    sub = {"tiny": "tiny", "targets": "targets"}.get(a.what, "quick")
+    out = a.out or (HERE if a.what == "all" else os.path.join(HERE, sub))
+    from ._common import machine_line
+
+    print(f"[benchmarks] {machine_line()}", flush=True)
     results = {}
     t_all = time.perf_counter()
     for name in names:

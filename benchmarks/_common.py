@@ -43,6 +43,41 @@ def cpu_model():
     return platform.processor() or "unknown"
 
 
+def lscpu_model():
+    """``lscpu``'s "Model name" (None without lscpu)."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    for line in out.splitlines():
+        if line.strip().startswith("Model name:"):
+            return line.split(":", 1)[1].strip()
+    return None
+
+
+def vector_flags():
+    """The vector extensions the CPU reports (avx2, avx512f, ...), from /proc/cpuinfo."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return [v for v in ("avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl") if v in have]
+    except OSError:
+        pass
+    return []
+
+
+def machine_line(info=None):
+    """One line for the log: the CPU model, its vector width and the load average."""
+    info = info or machine_info()
+    width = "AVX-512" if info.get("avx512f") else ("AVX2" if "avx2" in info.get("vector_flags", []) else "no AVX2")
+    return (
+        f"CPU: {info.get('lscpu_model') or info.get('cpu')} ({info.get('cores')} cores, {width}); "
+        f"load average {info.get('load_average_1_5_15')}"
+    )
+
+
 def machine_info():
     import jax
     import jaxlib
@@ -67,6 +102,8 @@ def machine_info():
         info["avx512f"] = " avx512f " in flags
     except OSError:
         pass
+    info["lscpu_model"] = lscpu_model()
+    info["vector_flags"] = vector_flags()
     return info
 
 

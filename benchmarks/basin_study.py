@@ -84,6 +84,9 @@ def child(args):
         "bare_run_s": bare_run,
         "bare_first_s": bare_compile,
         "overhead_run": run_s / bare_run - 1.0,
+        # the study's own rollout (compute only) against simulate_batch on the same samples
+        "study_rollout_rate": opt["n"] * cfg.n_steps / run_s,
+        "simulate_batch_rate": opt["n"] * cfg.n_steps / bare_run,
         "overhead_end_to_end": wall / bare_run - 1.0,
     }
 

@@ -1,8 +1,8 @@
 """Cost of the gradient of a rollout loss with respect to the four gains.
 
 Loss: mean over the batch of |x(T) - x_d(T)|^2 + |v(T) - x_d'(T)|^2 after ``steps`` RK4 steps
-(position mode, exact feed-forward, float32), the rollout being the public ``make_step``
-batched by the struct-of-arrays transformation and scanned.  Modes, each in its own process
+(position mode, exact feed-forward, float32), the rollout being the library's ``rollout``
+(``make_step`` batched struct-of-arrays, its default checks per block).  Modes, each in its own process
 (peak RSS from ``resource.getrusage``):
 
 * ``forward``: the loss alone;
@@ -20,11 +20,13 @@ from ._common import md_table, run_child, timeit
 
 
 def _setup(batch, steps, dtype="float32"):
-    import jax
+    """The loss of a ``steps``-step rollout (the library's ``rollout``, struct-of-arrays, its
+    default checks per block) as a function of the 4 gains."""
     import jax.numpy as jnp
 
     import geoquad_jax as gq
-    from geoquad_jax._rollout import Batch, final_summary, make_body
+    from geoquad_jax._rollout import Batch, final_summary
+    from geoquad_jax._soa import DEFAULT_DUP_COST, REVERSE_DUP_COST
 
     from ._common import random_states
     from ._variants import maneuver
@@ -33,33 +35,16 @@ def _setup(batch, steps, dtype="float32"):
     p = gq.QuadParams.paper(dt_)
     s0 = random_states(batch, dt_, seed=0, spread=0.5)
     man = maneuver("position")
-    from geoquad_jax._soa import DEFAULT_DUP_COST, REVERSE_DUP_COST
-
-    bodies = {
-        ck: make_body(
-            final_summary(),
-            dt=1e-3,
-            n_steps=steps,
-            batch=Batch(layout="soa", dup_cost=REVERSE_DUP_COST if ck else DEFAULT_DUP_COST),
-        )[0]
-        for ck in (False, True)
-    }  # the reverse pass (checkpointed) prefers every shared value stored
     T = steps * 1e-3
     xdT = jnp.stack([jnp.cos(T), jnp.sin(T), -1.0]).astype(dt_)[:, None]
     vdT = jnp.stack([-jnp.sin(T), jnp.cos(T), 0.0]).astype(dt_)[:, None]
-    fl0 = jnp.zeros((batch,), jnp.int32)
 
     def rollout(theta, ckpt):
         k = gq.Gains(kx=theta[0], kv=theta[1], kR=theta[2], kOmega=theta[3])
-
-        def body(carry, n):
-            s, fl = carry
-            s, fl, _, _ = bodies[ckpt](s, fl, (), n, man, p, k)
-            return (s, fl), None
-
-        if ckpt:
-            body = jax.checkpoint(body)
-        (sN, _), _ = jax.lax.scan(body, (s0, fl0), jnp.arange(steps, dtype=jnp.int32))
+        # the reverse pass (checkpointed per step) prefers every shared value stored
+        batch_ = Batch(layout="soa", dup_cost=REVERSE_DUP_COST if ckpt else DEFAULT_DUP_COST)
+        fin = gq.rollout(man, s0, p, k, final_summary(), dt=1e-3, n_steps=steps, remat=ckpt, batch=batch_)
+        sN = fin.state
         return jnp.mean(jnp.sum((sN.x - xdT) ** 2, 0) + jnp.sum((sN.v - vdT) ** 2, 0))
 
     theta = jnp.asarray([16 * 4.34, 5.6 * 4.34, 8.81, 2.54], dt_)

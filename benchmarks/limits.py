@@ -102,6 +102,55 @@ def step_cost(batch=4096, dtype="float32", layout="soa", min_fanout=2, integrato
     return res
 
 
+def _cost_of(compiled, batch):
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    hlo = compiled.as_text()
+    return {
+        "flops": ca.get("flops", float("nan")) / batch,
+        "bytes": ca.get("bytes accessed", float("nan")) / batch,
+        "fusions": hlo.count(" fusion("),
+        "hlo_lines": len(hlo.splitlines()),
+    }
+
+
+def block_cost(batch=4096, dtype="float32", K=16, min_fanout=2, dup_cost=64):
+    """XLA cost analysis of the rollout's pieces (``_rollout._pieces``), per vehicle: one step
+    with the checks and the freeze of a one-step block (``check_every=1``), one step without
+    them (the inner step of a block), and one block boundary; a vehicle-step with blocks of K
+    costs ``inner + boundary / K``.  (A compiled while loop's body is counted once, so the
+    pieces are compiled alone, as ``step_cost`` does for the step.)"""
+    import jax
+    import jax.numpy as jnp
+
+    import geoquad_jax as gq
+    from geoquad_jax._parallel import COMPILER_OPTIONS
+    from geoquad_jax._rollout import Batch, _pieces, final_summary, make_body
+
+    from ._common import random_states
+    from ._variants import maneuver
+
+    dt_ = jnp.dtype(dtype)
+    p = gq.QuadParams.paper(dt_)
+    k = gq.Gains.paper(p, dtype=dt_)
+    s0 = random_states(batch, dt_, seed=0)
+    man = maneuver("position")
+    b = Batch(layout="soa", min_fanout=min_fanout, dup_cost=dup_cost)
+    body = make_body(final_summary(), dt=1e-3, n_steps=1, batch=b)[0]
+    fast, boundary = _pieces(final_summary(), dt=1e-3, n_steps=1, batch=b)[:2]
+    fl0 = jnp.zeros((batch,), jnp.int32)
+    hold = jnp.zeros((batch,), bool)
+
+    def comp(f, *args):
+        return _cost_of(jax.jit(f, compiler_options=COMPILER_OPTIONS).lower(*args).compile(), batch)
+
+    per_step = comp(lambda s, fl, n: body(s, fl, (), n, man, p, k)[:2], s0, fl0, jnp.int32(3))
+    inner = comp(lambda s, fl, h, n: fast(s, fl, (), h, n, man, p, k)[:2], s0, fl0, hold, jnp.int32(3))
+    bnd = comp(lambda a, c, fl, h: boundary(a, c, fl, (), (), h)[:3], s0, s0, fl0, hold)
+    blocked = {key: inner[key] + bnd[key] / K for key in ("flops", "bytes", "fusions")}
+    return {"dtype": dtype, "K": K, "per_step": per_step, "inner": inner, "boundary": bnd, "blocked": blocked}
+
+
 _ARITH = {
     "add",
     "sub",
@@ -153,6 +202,7 @@ def run(cfg):
         "elementwise_f32_flops": elementwise_flops(),
         "copy_bytes_per_s": copy_bandwidth(cfg.get("copy_mb", 256)),
         "costs": [step_cost(B, layout="soa", min_fanout=2)],
+        "block_costs": [block_cost(B)],
     }
     if cfg.get("cost_variants", True):
         res["costs"] += [
@@ -161,6 +211,7 @@ def run(cfg):
             step_cost(B, layout="vmap"),
             step_cost(B, dtype="float64", layout="soa", min_fanout=2),
         ]
+        res["block_costs"].append(block_cost(B, dtype="float64"))
     return res
 
 
@@ -201,8 +252,25 @@ def table(res):
         ],
         rows,
     )
-    return (
+    out = (
         t1
         + "\n\nXLA cost analysis of one batched RK4 step (position mode, exact feed-forward), per vehicle-step:\n\n"
         + t2
     )
+    bcs = res.get("block_costs") or []
+    if bcs:
+        rows = []
+        for bc in bcs:
+            for name, label in (
+                ("per_step", "step with checks and freeze (check_every = 1)"),
+                ("inner", "step without them (inside a block)"),
+                ("boundary", "block boundary (checks, freeze)"),
+                ("blocked", f"vehicle-step with blocks of K = {bc['K']}: inner + boundary / K"),
+            ):
+                c = bc[name]
+                rows.append((bc["dtype"], label, c["flops"], c["bytes"], c["fusions"]))
+        out += (
+            "\n\nChecks per block (`_rollout._pieces`, struct-of-arrays, B = 4096), XLA cost analysis per vehicle:\n\n"
+            + md_table(["dtype", "piece", "compiled FLOP", "bytes", "fusions"], rows)
+        )
+    return out

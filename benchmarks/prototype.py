@@ -2,9 +2,9 @@
 
 The prototype (a throwaway script written outside this project to find how fast XLA:CPU can
 run the position-mode closed loop with the exact Omega_c, dOmega_c, RK4, float32; not part of
-geoquad-jax and not distributed with it) is looked for in the folder named by the
-``GEOQUAD_PROTOTYPE`` environment variable, by default ``../shared/reference/perf-prototype``
-next to the repository; the benchmark is skipped when it is absent.
+geoquad-jax and not distributed with it) is looked for in the folder given by
+``python -m benchmarks ... --prototype DIR`` (or the ``GEOQUAD_PROTOTYPE`` environment
+variable; the folder holding its ``rollouts.py``); the benchmark is skipped without one.
 
 Both run in ONE fresh child process with 2 host devices and
 ``--xla_cpu_prefer_vector_width=512`` (the prototype's own setting; ours sets it per
@@ -26,10 +26,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def prototype_dir():
-    d = os.environ.get("GEOQUAD_PROTOTYPE") or os.path.join(
-        os.path.dirname(HERE), "..", "shared", "reference", "perf-prototype"
-    )
-    d = os.path.normpath(d)
+    """The prototype's folder (``$GEOQUAD_PROTOTYPE``, set by ``--prototype``) or None."""
+    d = os.environ.get("GEOQUAD_PROTOTYPE")
+    if not d:
+        return None
+    d = os.path.normpath(os.path.abspath(d))
     return d if os.path.isfile(os.path.join(d, "rollouts.py")) else None
 
 
@@ -101,7 +102,7 @@ def child(args):
 def run(cfg):
     d = prototype_dir()
     if d is None:
-        return {"skipped": True, "reason": "prototype not found (set GEOQUAD_PROTOTYPE)"}
+        return {"skipped": True, "reason": "no prototype folder given (--prototype DIR or GEOQUAD_PROTOTYPE)"}
     opt = {
         "dir": d,
         "batches": cfg.get("proto_batches", [4096, 65536]),

@@ -48,9 +48,14 @@ failing step on; a summary that must ignore them freezes itself on ``info.finite
 own state, as the basin study's summary does: its class, ``last_bad``, maxima and
 ``stop_step`` are then those of per-step checks, only its final errors are taken at the
 held state).  For samples that stay finite and never stop, every value is the same as
-with ``check_every=1`` (bit for bit: the same operations in the same order,
-tests/test_blocks.py).  Non-finiteness that does not last until the block end (a NaN that
-becomes finite again within K steps) is not seen; NaN and Inf propagate through the step.
+with ``check_every=1`` (bit for bit: the block end is materialized, so the step compiles to
+the same code whatever K; under the library's compiler options ``_parallel.COMPILER_OPTIONS``,
+to rounding under a plain ``jax.jit``; tests/test_blocks.py), and so are the flags, except
+``FLAG_R_NOT_ROTATION`` for a drift of R that did not last to a block end (the RK4 step
+projects R back at every step, so a transient drift above the tolerance can be repaired
+within the block; blocks never raise a flag that per-step checks would not).
+Non-finiteness that does not last until the block end (a NaN that becomes finite again
+within K steps) is not seen; NaN and Inf propagate through the step.
 
 Batching is applied to the single-vehicle step from outside, at one place
 (:func:`batched`): ``jax.vmap`` or the struct-of-arrays transformation of ``_soa.py``,

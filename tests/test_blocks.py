@@ -185,8 +185,8 @@ def test_boundary_checks():
 @pytest.mark.slow
 def test_simulate_batch_blocks_equal_per_step_checks():
     """float64, struct-of-arrays: finite vehicles bit for bit the same with the default blocks as
-    with check_every=1 (trajectory every 5th sample and final outputs); the overflowing ones
-    flagged, finite, held."""
+    with check_every=1 (trajectory every 5th sample and final outputs; the flags but a drift of R
+    that lasted less than a block); the overflowing ones flagged, finite."""
     B = 64
     rng = np.random.default_rng(3)
     R = jnp.stack([so3.exp(jnp.asarray(rng.normal(size=3))) for _ in range(B)], -1)
@@ -202,12 +202,25 @@ def test_simulate_batch_blocks_equal_per_step_checks():
     assert bad[::8].all() and not bad[1::8].any()
     assert np.array_equal(bad, (np.asarray(tK.flags[-1]) & gq.FLAG_NONFINITE) != 0)
     assert all(np.all(np.isfinite(a)) for a in _leaves(tK))
-    for a, b in zip(_leaves(t1), _leaves(tK)):
-        np.testing.assert_array_equal(a[..., ~bad], b[..., ~bad])
+
+    def same(x, y):  # every value of the finite vehicles; flags but a transient drift of R
+        px, py = jax.tree_util.tree_flatten_with_path(x)[0], jax.tree_util.tree_flatten_with_path(y)[0]
+        for (path, a), (_, b) in zip(px, py):
+            if "flags" not in jax.tree_util.keystr(path):
+                np.testing.assert_array_equal(np.asarray(a)[..., ~bad], np.asarray(b)[..., ~bad])
+        fa, fb = np.asarray(x.out.flags)[..., ~bad], np.asarray(y.out.flags)[..., ~bad]
+        drift = gq.FLAG_R_NOT_ROTATION
+        np.testing.assert_array_equal(fa & ~drift, fb & ~drift)
+        assert not np.any(fb & ~fa)  # blocks check a subset of the steps: never a flag more
+        return fa, fb
+
+    fa, fb = same(t1, tK)
+    # (a drift of R above 1e-3 that the next steps' projections repair, seen between block ends only
+    # by per-step checks: this batch has such vehicles, with HEADING_NEAR_DEGENERATE transients)
+    assert np.any(fa[-1] & gq.FLAG_R_NOT_ROTATION & ~fb[-1]) or np.array_equal(fa, fb)
     f1 = gq.simulate_batch(s0, HOVER, p, k, dt=0.01, t_final=0.8, check_every=1)
     fK = gq.simulate_batch(s0, HOVER, p, k, dt=0.01, t_final=0.8)
-    for a, b in zip(_leaves(f1), _leaves(fK)):
-        np.testing.assert_array_equal(a[..., ~bad], b[..., ~bad])
+    same(f1, fK)
     np.testing.assert_array_equal(np.asarray(fK.state.x), np.asarray(tK.state.x[-1]))
 
 
