@@ -202,7 +202,7 @@ def run(cfg):
         "elementwise_f32_flops": elementwise_flops(),
         "copy_bytes_per_s": copy_bandwidth(cfg.get("copy_mb", 256)),
         "costs": [step_cost(B, layout="soa", min_fanout=2)],
-        "block_costs": [block_cost(B)],
+        "block_costs": [block_cost(B)] if cfg.get("block_costs", True) else [],
     }
     if cfg.get("cost_variants", True):
         res["costs"] += [
@@ -211,7 +211,8 @@ def run(cfg):
             step_cost(B, layout="vmap"),
             step_cost(B, dtype="float64", layout="soa", min_fanout=2),
         ]
-        res["block_costs"].append(block_cost(B, dtype="float64"))
+        if cfg.get("block_costs", True):
+            res["block_costs"].append(block_cost(B, dtype="float64"))
     return res
 
 

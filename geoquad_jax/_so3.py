@@ -105,6 +105,14 @@ def safe_norm(x, eps=None):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def safe_divisor_norm(x):
+    """``||x||``, or 1 where ``||x||^2`` is below the smallest normal number: a divisor for
+    ``x / ||x||`` that is never 0, with one select.  Equal, in value and gradient, to
+    ``where(safe_norm(x) > 0, safe_norm(x), 1)`` (zero gradient where the 1 is taken)."""
+    sq = jnp.sum(x * x)
+    return jnp.sqrt(jnp.where(sq > jnp.finfo(sq.dtype).tiny, sq, 1.0))
+
+
 def _sinc_terms(th2):
     """sin(t)/t, (1-cos t)/t^2, (t - sin t)/t^3 as functions of t^2, safe at 0.
 

@@ -39,15 +39,11 @@ def rc_from_force(A, b1d):
 
     Norms use the double-``where`` form; callers replace degenerate inputs first.
     """
-    b3c = -A / _nz(_so3.safe_norm(A))
+    b3c = -A / _so3.safe_divisor_norm(A)
     C = _so3.cross(b3c, b1d)  # b3c x b1d; b2c = C / ||C||
-    b2c = C / _nz(_so3.safe_norm(C))
+    b2c = C / _so3.safe_divisor_norm(C)
     b1c = _so3.cross(b2c, b3c)  # = -(b3c x (b3c x b1d)) / ||b3c x b1d||, eq. (36)
     return jnp.stack([b1c, b2c, b3c], axis=1)
-
-
-def _nz(n):
-    return jnp.where(n > 0, n, 1.0)
 
 
 def unit_jet(a, a1, a2):
@@ -55,7 +51,7 @@ def unit_jet(a, a1, a2):
 
     n = ||a||, n' = u.a', u' = (a' - u n')/n, n'' = u'.a' + u.a'', u'' = (a'' - 2 u' n' - u n'')/n.
     """
-    n = _nz(_so3.safe_norm(a))
+    n = _so3.safe_divisor_norm(a)
     u = a / n
     n1 = _so3.dot(u, a1)
     u1 = (a1 - u * n1) / n
@@ -110,7 +106,7 @@ def computed_attitude(A, b1d, R, scale, heading_tol=None, jets=None):
     nA = _so3.safe_norm(A)
     degA = nA <= tol * scale
     A = jnp.where(degA, -scale * R[:, 2], A)
-    b3c = -A / _nz(_so3.safe_norm(A))
+    b3c = -A / _so3.safe_divisor_norm(A)
 
     htol = tol if heading_tol is None else heading_tol
 
