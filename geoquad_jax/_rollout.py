@@ -273,9 +273,11 @@ def rollout(
     m = max(K // se, 1)  # saved samples per block
 
     def block(carry, n0):
+        # the block's start and end materialized: the step never fuses with the boundary, so it
+        # compiles to the same code whatever K (a sample's values do not depend on K)
+        carry = lax.optimization_barrier(carry)
         s0b, _, ss0b, hold = carry
         (s1, fl1, ss1, _), parts = lax.scan(inner, carry, n0 + jnp.arange(K, dtype=jnp.int32))
-        # materialized: the boundary never fuses into the step (so a sample's values do not depend on K)
         s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
         s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
         if not rec:

@@ -232,7 +232,21 @@ def test_basin_study_blocks_equal_per_step_checks():
     from geoquad_jax import basin
     from geoquad_jax.basin import _study
 
-    cfg = basin.BasinConfig(mode="position", n_samples=96, t_final=0.8, dt=5e-3, omega_max=300.0, dtype="float64")
+    # x_div = 1.2 m with starts up to 1 m off: some samples overshoot past it in mid-horizon (diverged)
+    cfg = basin.BasinConfig(
+        mode="position",
+        n_samples=96,
+        t_final=0.8,
+        dt=5e-3,
+        omega_max=10.0,
+        x_radius=1.0,
+        x_div=1.2,
+        x_tol=0.3,
+        v_tol=0.5,
+        psi_tol=1e-2,
+        omega_tol=0.5,
+        dtype="float64",
+    )
     ic = basin.sample_initial_conditions(cfg)
     s0 = jax.tree_util.tree_map(lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1), ic.state)
     p, k = _study.cast_params(cfg)
@@ -249,7 +263,9 @@ def test_basin_study_blocks_equal_per_step_checks():
     (a1, e1), (aK, eK) = run(1), run(None)
     c1, cK = _study.classify(a1, cfg.n_steps), _study.classify(aK, cfg.n_steps)
     np.testing.assert_array_equal(c1, cK)
-    assert {_study.CONVERGED, _study.DIVERGED} <= set(c1.tolist())  # both kinds present
+    assert _study.DIVERGED in set(c1.tolist()) and len(set(c1.tolist())) >= 2
+    stop = np.asarray(a1.stop_step)
+    assert np.any((stop > 0) & (stop % 16 != 0))  # a divergence in the middle of a block
     for name in ("last_bad", "max_psi", "max_eomega", "max_ex", "max_ev", "stop_step", "flags", "diverged"):
         np.testing.assert_array_equal(np.asarray(getattr(a1, name)), np.asarray(getattr(aK, name)), err_msg=name)
     live = ~np.asarray(a1.frozen)
