@@ -148,6 +148,22 @@ def test_save_every_with_blocks():
         np.testing.assert_array_equal(a[-1], b[-1])
 
 
+@pytest.mark.slow
+def test_save_every_a_multiple_of_the_block():
+    """save_every 20 with blocks of 10 (one saved sample per two blocks): the finite vehicle's
+    records are those of per-step checks, the failing one's the state held at its block start."""
+    j, _ = _per_step_failure()
+    _, _, s1, o1 = _run(1)
+    _, nG, sG, oG = _run(10, 20)
+    np.testing.assert_array_equal(nG[:, 0], [0, 20, 40])
+    for a, b in zip(_leaves((s1, o1)), _leaves((sG, oG))):
+        np.testing.assert_array_equal(a[::20, ..., 0], b[..., 0])
+    b0 = j // 10 * 10
+    for a, b in zip(_leaves(s1), _leaves(sG)):  # vehicle 1 held at its block start b0 = 10
+        np.testing.assert_array_equal(b[1:, ..., 1], np.broadcast_to(a[b0, ..., 1], b[1:, ..., 1].shape))
+    assert np.all(np.asarray(oG.flags[1:, 1]) & gq.FLAG_NONFINITE)
+
+
 def test_boundary_checks():
     """The boundary alone: a drifted R is flagged (not frozen); a non-finite state is frozen at the
     block start; stop freezes; a non-finite summary state is set back; a held sample stays held."""
