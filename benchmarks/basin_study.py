@@ -93,7 +93,11 @@ def child(args):
 
 def run(cfg):
     opt = {"n": cfg.get("basin_n", 4096), "t_final": cfg.get("basin_t_final", 5.0)}
-    r = run_child(["_child", "basin", json.dumps(opt)], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    r = run_child(
+        ["_child", "basin", json.dumps(opt)],
+        {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+        timeout=cfg.get("basin_timeout", 1800),
+    )
     r["extrapolated_1e6_x_5s_h"] = 1e6 * 5.0 / r["t_final"] / r["samples_per_s"] / 3600.0
     return r
 
