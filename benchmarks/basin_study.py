@@ -84,13 +84,20 @@ def child(args):
         "bare_run_s": bare_run,
         "bare_first_s": bare_compile,
         "overhead_run": run_s / bare_run - 1.0,
+        # the study's own rollout (compute only) against simulate_batch on the same samples
+        "study_rollout_rate": opt["n"] * cfg.n_steps / run_s,
+        "simulate_batch_rate": opt["n"] * cfg.n_steps / bare_run,
         "overhead_end_to_end": wall / bare_run - 1.0,
     }
 
 
 def run(cfg):
     opt = {"n": cfg.get("basin_n", 4096), "t_final": cfg.get("basin_t_final", 5.0)}
-    r = run_child(["_child", "basin", json.dumps(opt)], {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    r = run_child(
+        ["_child", "basin", json.dumps(opt)],
+        {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"},
+        timeout=cfg.get("basin_timeout", 1800),
+    )
     r["extrapolated_1e6_x_5s_h"] = 1e6 * 5.0 / r["t_final"] / r["samples_per_s"] / 3600.0
     return r
 

@@ -17,7 +17,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import Maneuver, as_maneuver
 from ._parallel import top_level_jit
-from ._rollout import rollout, trajectory_summary
+from ._rollout import check_block, rollout, trajectory_summary
 from ._step import closed_loop, make_step
 from ._types import ControlOutput, Gains, QuadParams, State, _pytree
 from ._validate import (
@@ -39,9 +39,11 @@ class Trajectory:
     t: (N,);  state: State with leading axis N;  mode: (N,) int flight mode (0 attitude,
     1 position, 2 velocity);  segment: (N,) int active segment;  out: ControlOutput with
     leading axis N (the control applied from that sample on, and its diagnostics).
-    ``flags`` accumulates: sample n carries every flag raised at or before it.  A step that
-    gave a non-finite state freezes the sample (later samples repeat the last finite state)
-    and sets ``FLAG_NONFINITE`` from the next sample on.  (From ``simulate_batch`` every leaf
+    ``flags`` accumulates: sample n carries every flag raised at or before it.  A sample
+    that goes non-finite is frozen at the last finite block boundary (the checks run once per
+    block of ``check_every`` steps; later samples repeat that state, ``FLAG_NONFINITE`` set
+    from the sample after it; with ``check_every=1``: the last finite state, flagged from the
+    next sample on; see ``_rollout.py``).  (From ``simulate_batch`` every leaf
     has the batch as its last axis.)
     """
 
@@ -87,7 +89,7 @@ def trajectory_from(result, dt: float, dtype) -> Trajectory:
     return Trajectory(t=n.astype(dtype) * jnp.asarray(dt, dtype), state=states, mode=modes, segment=segs, out=outs)
 
 
-def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit):
+def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_limit, check_every=None):
     res = rollout(
         maneuver,
         s0,
@@ -99,11 +101,14 @@ def _simulate(s0, maneuver, p, k, *, dt, n_steps, integrator, save_every, motor_
         integrator=integrator,
         motor_limit=motor_limit,
         save_every=save_every,
+        check_every=check_every,
     )
     return trajectory_from(res, dt, s0.x.dtype)
 
 
-_simulate = top_level_jit(_simulate, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit"))
+_simulate = top_level_jit(
+    _simulate, static_argnames=("dt", "n_steps", "integrator", "save_every", "motor_limit", "check_every")
+)
 
 
 _REF_SHAPES = {
@@ -177,6 +182,7 @@ def simulate(
     integrator: str = "rk4",
     save_every: int = 1,
     motor_limit: float | None = None,
+    check_every: int | None = None,
 ) -> Trajectory:
     """Simulate the closed loop of one vehicle from ``s0`` under ``maneuver``.
 
@@ -188,6 +194,9 @@ def simulate(
       integrator: a key of ``INTEGRATORS`` (``"rk4"``, ``"rkmk4"``, ``"euler"``).
       save_every: keep every ``save_every``-th sample (must divide the number of steps).
       motor_limit: if given, each rotor thrust of eq. (1) is clipped to ``[0, motor_limit]``.
+      check_every: the finiteness / SO(3)-drift checks and the freeze run once per block of
+        this many steps (default: :func:`geoquad_jax._rollout.check_block`; 1: at every step,
+        a non-finite sample then held at its last finite state; see docs/equations.md).
 
     Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` samples.  A trajectory
     larger than half the physical memory (``$GEOQUAD_MAX_OUTPUT_BYTES`` to change) is refused
@@ -208,6 +217,7 @@ def simulate(
     motor_limit = validate_options(integrator, save_every, n_steps, motor_limit)
     save_every = int(save_every)  # (a numpy integer is fine)
     validate_output_size(n_steps // save_every + 1, 1, dtype, "simulate")
+    check_every = check_block(n_steps, save_every, check_every)
     check_commands(maneuver)
     return _simulate(
         s0,
@@ -219,4 +229,5 @@ def simulate(
         integrator=integrator,
         save_every=save_every,
         motor_limit=motor_limit,
+        check_every=check_every,
     )
