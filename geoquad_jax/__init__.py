@@ -4,10 +4,21 @@ from . import _so3 as so3
 from . import basin, certificates, falsify, maneuvers, vehicles
 from ._batch import BatchFinal, simulate_batch
 from ._commands import MODE_NAMES, AttitudeCommand, Constant, PositionCommand, VelocityCommand, taylor
-from ._dynamics import StateDot, dynamics, mixer_matrix, saturate_wrench, thrusts_from_wrench, wrench_from_thrusts
+from ._dynamics import (
+    MIXERS,
+    StateDot,
+    dynamics,
+    mixer_matrix,
+    prioritized_thrusts,
+    rotor_commands,
+    saturate_wrench,
+    thrusts_from_wrench,
+    wrench_from_thrusts,
+)
 from ._fingerprint import command_fingerprint, segment_fingerprints
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, Segment
+from ._plant import Plant, gust_force, sample_seed
 from ._rollout import Batch, SoAFallbackWarning, StepInfo, Summary, rollout
 from ._simulate import Trajectory, simulate
 from ._step import closed_loop, make_step
@@ -67,6 +78,12 @@ __all__ = [
     "saturate_wrench",
     "thrusts_from_wrench",
     "wrench_from_thrusts",
+    "prioritized_thrusts",
+    "rotor_commands",
+    "MIXERS",
+    "Plant",
+    "gust_force",
+    "sample_seed",
     "INTEGRATORS",
     "Maneuver",
     "Segment",

@@ -14,6 +14,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import as_maneuver
 from ._parallel import DEFAULT_CHUNK, run_batched
+from ._plant import Plant, cast_params
 from ._rollout import LAYOUTS, Batch, final_summary, rollout, trajectory_summary
 from ._simulate import check_commands, trajectory_from
 from ._soa import DEFAULT_DUP_COST, DEFAULT_MIN_FANOUT
@@ -155,8 +156,8 @@ def simulate_batch(
     maneuver = as_maneuver(maneuver)
     if not isinstance(s0, State):
         raise TypeError(f"s0 must be a geoquad_jax.State (batched, batch last), got {type(s0).__name__}")
-    if not isinstance(params, QuadParams):
-        raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(params).__name__}")
+    if not isinstance(params, (QuadParams, Plant)):
+        raise TypeError(f"params must be a geoquad_jax.QuadParams or a geoquad_jax.Plant, got {type(params).__name__}")
     if not isinstance(gains, Gains):
         raise TypeError(f"gains must be a geoquad_jax.Gains, got {type(gains).__name__}")
     shapes = {f: tuple(np.shape(getattr(s0, f))) for f in ("x", "v", "R", "omega")}
@@ -181,7 +182,7 @@ def simulate_batch(
         else:
             single(tree)
     dtype = jnp.result_type(s0.x)
-    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
+    s0, params, gains = cast_tree(s0, dtype), cast_params(params, dtype), cast_tree(gains, dtype)
     validate_state_batch(s0)
     if params_batched:
         _check_batched_tree(params, "params", validate_params, B)  # shapes (vehicle 0)

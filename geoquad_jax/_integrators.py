@@ -26,7 +26,28 @@ __all__ = ["rk4", "rkmk4", "lie_euler", "INTEGRATORS"]
 
 def _lin(s: State, h, d, R=None):
     """s + h * d for the Euclidean parts; R given separately."""
-    return State(x=s.x + h * d.x_dot, v=s.v + h * d.v_dot, R=s.R if R is None else R, omega=s.omega + h * d.omega_dot)
+    return State(
+        x=s.x + h * d.x_dot,
+        v=s.v + h * d.v_dot,
+        R=s.R if R is None else R,
+        omega=s.omega + h * d.omega_dot,
+        rotor=_rotor(s, h, d),
+    )
+
+
+def _rotor(s: State, h, d):
+    """The rotor thrusts (State.rotor) + h * d.rotor_dot; None without rotor dynamics, and
+    held where the vector field gives them no derivative."""
+    if s.rotor is None or d.rotor_dot is None:
+        return s.rotor
+    return s.rotor + h * d.rotor_dot
+
+
+def _rk4_rotor(s: State, w, k1, k2, k3, k4):
+    """The RK4 combination of the rotor derivatives (see :func:`_rotor`)."""
+    if s.rotor is None or k1.rotor_dot is None:
+        return s.rotor
+    return s.rotor + w * (k1.rotor_dot + 2 * k2.rotor_dot + 2 * k3.rotor_dot + k4.rotor_dot)
 
 
 def rk4(F: Callable, s: State, t, dt):
@@ -48,7 +69,7 @@ def rk4(F: Callable, s: State, t, dt):
     v = s.v + w * (k1.v_dot + 2 * k2.v_dot + 2 * k3.v_dot + k4.v_dot)
     om = s.omega + w * (k1.omega_dot + 2 * k2.omega_dot + 2 * k3.omega_dot + k4.omega_dot)
     R = s.R + w * (Rdot(s, k1) + 2 * Rdot(s2, k2) + 2 * Rdot(s3, k3) + Rdot(s4, k4))
-    return State(x=x, v=v, R=_so3.project_to_so3(R), omega=om), out
+    return State(x=x, v=v, R=_so3.project_to_so3(R), omega=om, rotor=_rk4_rotor(s, w, k1, k2, k3, k4)), out
 
 
 def _dexpinv_neg(theta, Omega):
@@ -81,7 +102,7 @@ def rkmk4(F: Callable, s: State, t, dt):
     x = s.x + w * (k1.x_dot + 2 * k2.x_dot + 2 * k3.x_dot + k4.x_dot)
     v = s.v + w * (k1.v_dot + 2 * k2.v_dot + 2 * k3.v_dot + k4.v_dot)
     om = s.omega + w * (k1.omega_dot + 2 * k2.omega_dot + 2 * k3.omega_dot + k4.omega_dot)
-    return State(x=x, v=v, R=_so3.mm(R0, _so3.exp(theta)), omega=om), out
+    return State(x=x, v=v, R=_so3.mm(R0, _so3.exp(theta)), omega=om, rotor=_rk4_rotor(s, w, k1, k2, k3, k4)), out
 
 
 def lie_euler(F: Callable, s: State, t, dt):

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ._plant import initial_rotors
 from ._so3 import orthogonality_error
 from ._soa import DEFAULT_DUP_COST, DEFAULT_MIN_FANOUT
 from ._step import make_step
@@ -124,9 +125,10 @@ class SoAFallbackWarning(UserWarning):
 
 
 def finite_state(s: State):
-    """All of x, v, R, Omega finite (a scalar bool)."""
+    """All of x, v, R, Omega (and the rotor thrusts, where the state has them) finite (a scalar bool)."""
     ok = jnp.all(jnp.isfinite(s.x)) & jnp.all(jnp.isfinite(s.v))
-    return ok & jnp.all(jnp.isfinite(s.R)) & jnp.all(jnp.isfinite(s.omega))
+    ok = ok & jnp.all(jnp.isfinite(s.R)) & jnp.all(jnp.isfinite(s.omega))
+    return ok if s.rotor is None else ok & jnp.all(jnp.isfinite(s.rotor))
 
 
 def batched(
@@ -194,6 +196,7 @@ def rollout(
 
     if remat:
         scan_step = jax.checkpoint(scan_step)
+    s0 = initial_rotors(s0, params, motor_limit)  # a Plant with rotor dynamics: rotors at hover
     carry = (s0, vflags0(s0, params, gains).astype(jnp.int32), vinit(s0))
     if summary.record is None or save_every == 1:
         carry, recs = lax.scan(scan_step, carry, jnp.arange(n_steps, dtype=jnp.int32))

@@ -17,6 +17,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import Maneuver, as_maneuver
 from ._parallel import top_level_jit
+from ._plant import cast_params
 from ._rollout import rollout, trajectory_summary
 from ._step import closed_loop, make_step
 from ._types import ControlOutput, Gains, QuadParams, State, _pytree
@@ -200,7 +201,7 @@ def simulate(
     # ... then cast (outside the jit: Python floats and other dtypes would retrace) and check the
     # values again as the rollout will see them (1e-60 is 0 in float32)
     dtype = jnp.result_type(s0.x)
-    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
+    s0, params, gains = cast_tree(s0, dtype), cast_params(params, dtype), cast_tree(gains, dtype)
     validate_state(s0, "s0")  # (float64 1e300 is inf in float32)
     validate_params(params)
     validate_gains(gains)

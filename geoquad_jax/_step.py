@@ -9,34 +9,57 @@ import jax.numpy as jnp
 from ._dynamics import dynamics, saturate_wrench
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, as_maneuver
+from ._plant import Plant, measured_state, plant_dynamics, plant_wrench
 from ._types import FLAG_MOTOR_SATURATED, FLAG_NONFINITE, Gains, QuadParams, State
 
 __all__ = ["make_step", "closed_loop", "applied_control"]
 
 
-def applied_control(maneuver: Maneuver, s: State, t, idx, p: QuadParams, k: Gains, motor_limit=None):
-    """The ControlOutput of segment ``idx`` at (s, t) with the wrench actually applied: with
-    ``motor_limit``, each rotor thrust of eq. (1) clipped to ``[0, motor_limit]`` (f and M
-    then hold the clipped wrench, FLAG_MOTOR_SATURATED marks a clip, and FLAG_NONFINITE a
-    wrench that the mixer made non-finite)."""
-    out = maneuver.control(s, t, idx, p, k)
-    if motor_limit is None:
-        return out
-    f, M, sat = saturate_wrench(out.f, out.M, p, motor_limit)
+def _applied(out, f, M, sat):
+    """``out`` with the applied wrench (f, M), FLAG_MOTOR_SATURATED where a rotor limit acted
+    and FLAG_NONFINITE where the mixer made the wrench non-finite."""
     bad = ~(jnp.isfinite(f) & jnp.all(jnp.isfinite(M)))
     fl = out.flags | jnp.where(sat, FLAG_MOTOR_SATURATED, 0) | jnp.where(bad, FLAG_NONFINITE, 0)
     return out.replace(f=f, M=M, flags=fl.astype(jnp.int32))
 
 
-def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=None):
+def _control(maneuver, s, t, idx, p, k, motor_limit, n):
+    """(ControlOutput with the applied wrench, the rotor commands or None)."""
+    if isinstance(p, Plant):
+        out = maneuver.control(measured_state(s, p, n), t, idx, p.nominal, k)
+        f, M, sat, f_cmd = plant_wrench(out, s, p, motor_limit)
+        if f_cmd is None:  # no rotor-level part: the controller's wrench is applied as is
+            return out, None
+        return _applied(out, f, M, sat), f_cmd
+    out = maneuver.control(s, t, idx, p, k)
+    if motor_limit is None:
+        return out, None
+    f, M, sat = saturate_wrench(out.f, out.M, p, motor_limit)
+    return _applied(out, f, M, sat), None
+
+
+def applied_control(maneuver: Maneuver, s: State, t, idx, p: QuadParams, k: Gains, motor_limit=None, n=0):
+    """The ControlOutput of segment ``idx`` at (s, t) with the wrench actually applied: with
+    ``motor_limit``, each rotor thrust of eq. (1) clipped to ``[0, motor_limit]`` (f and M
+    then hold the clipped wrench, FLAG_MOTOR_SATURATED marks a clip, and FLAG_NONFINITE a
+    wrench that the mixer made non-finite).  ``p`` may be a :class:`~geoquad_jax.Plant`
+    (then f, M are the wrench the plant applies; ``n``: the step, for its sensor noise)."""
+    return _control(maneuver, s, t, idx, p, k, motor_limit, n)[0]
+
+
+def closed_loop(maneuver: Maneuver, p: QuadParams, k: Gains, idx, motor_limit=None, n=0):
     """The closed-loop vector field ``F(state, t) -> (StateDot, ControlOutput)`` of segment ``idx``.
 
     With ``motor_limit``, each rotor thrust of eq. (1) is clipped to ``[0, motor_limit]``; the
     ControlOutput then carries the applied (clipped) f and M, and FLAG_MOTOR_SATURATED where a
-    rotor was clipped (the commanded wrench is the controller's: ``maneuver.control``)."""
+    rotor was clipped (the commanded wrench is the controller's: ``maneuver.control``).
+    ``p`` may be a :class:`~geoquad_jax.Plant` (``_plant.py``: mismatch, rotor dynamics,
+    mixer, disturbances; sensor noise of step ``n``, held over the step's stages)."""
 
     def F(s, t):
-        out = applied_control(maneuver, s, t, idx, p, k, motor_limit)
+        out, f_cmd = _control(maneuver, s, t, idx, p, k, motor_limit, n)
+        if isinstance(p, Plant):
+            return plant_dynamics(s, t, out.f, out.M, f_cmd, p), out
         return dynamics(s, out.f, out.M, p), out
 
     return F
@@ -58,14 +81,15 @@ class _Step:
     def __call__(self, s: State, n, p: QuadParams, k: Gains):
         m = self.maneuver
         idx = m.segment_index(n, self.dt)
-        F = closed_loop(m, p, k, idx, self.motor_limit)
+        F = closed_loop(m, p, k, idx, self.motor_limit, n)
         s_next, out = self.method(F, s, self._t(n, s.x.dtype), jnp.asarray(self.dt, s.x.dtype))
         return s_next, out, idx, m.mode_at(idx)
 
     def sample(self, s: State, n, p: QuadParams, k: Gains):
         m = self.maneuver
         idx = m.segment_index(jnp.maximum(jnp.asarray(n, jnp.int32) - 1, 0), self.dt)
-        return applied_control(m, s, self._t(n, s.x.dtype), idx, p, k, self.motor_limit), idx, m.mode_at(idx)
+        out = applied_control(m, s, self._t(n, s.x.dtype), idx, p, k, self.motor_limit, n)
+        return out, idx, m.mode_at(idx)
 
 
 def make_step(maneuver, dt: float, integrator: str = "rk4", motor_limit: float | None = None):

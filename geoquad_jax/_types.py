@@ -103,13 +103,17 @@ class State:
     """Vehicle state on SE(3) x R^6 (Section 2).
 
     x: (3,) position in the inertial frame (e3 points down);  v: (3,) inertial velocity;
-    R: (3, 3) rotation body -> inertial;  omega: (3,) body angular velocity Omega.
+    R: (3, 3) rotation body -> inertial;  omega: (3,) body angular velocity Omega;
+    rotor: None (rotors respond instantly: today's plant), or (4,) the rotor thrusts
+    f_1..f_4 of eq. (1) [N] when a :class:`~geoquad_jax.Plant` has rotor dynamics (a
+    first-order lag; ``rollout`` fills it with the hover thrust where it is None).
     """
 
     x: Array
     v: Array
     R: Array
     omega: Array
+    rotor: Array = None
 
     @classmethod
     def hover(cls, x=(0.0, 0.0, 0.0), R=None, dtype=None):

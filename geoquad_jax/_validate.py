@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _so3
+from ._plant import Plant
 from ._types import FLAG_BAD_GAINS, FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS, FLAG_NONFINITE, Gains, QuadParams, State
 
 #: the step counter is int32
@@ -63,8 +64,10 @@ def validate_state(s: State, name="state"):
     _shape(f"{name}.v", s.v, (3,))
     _shape(f"{name}.R", s.R, (3, 3))
     _shape(f"{name}.omega", s.omega, (3,))
+    if s.rotor is not None:
+        _shape(f"{name}.rotor", s.rotor, (4,))
     _float_dtypes(s, name)
-    for fld in ("x", "v", "R", "omega"):
+    for fld in ("x", "v", "R", "omega") + (() if s.rotor is None else ("rotor",)):
         a = getattr(s, fld)
         if _concrete(a) and not np.all(np.isfinite(np.asarray(a))):
             raise ValueError(f"{name}.{fld} has non-finite entries: {np.asarray(a)}")
@@ -89,7 +92,14 @@ def _float_dtypes(tree, name):
     """Every leaf float32 or float64 (complex, integer or 16-bit floats are refused: the
     tolerances and flags are set for these two); Python lists and tuples are refused by name."""
     for fld, a in vars(tree).items():
+        if a is None or isinstance(a, str):  # an optional field that is off; a static option
+            continue
+        if hasattr(a, "__dataclass_fields__"):  # a nested pytree (a Plant's QuadParams)
+            _float_dtypes(a, f"{name}.{fld}")
+            continue
         _no_list(a, f"{name}.{fld}")
+        if fld == "seed" and type(tree).__name__ == "Plant":
+            continue
         dt = np.dtype(jnp.result_type(a))
         if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise TypeError(f"{name}.{fld} must be float32 or float64, got {dt} (cast with .astype(jnp.float32))")
@@ -112,7 +122,7 @@ def validate_state_batch(s: State, name="s0"):
     _float_dtypes(s, name)
     if not _concrete(s.x, s.v, s.R, s.omega):
         return
-    for fld in ("x", "v", "R", "omega"):
+    for fld in ("x", "v", "R", "omega") + (() if s.rotor is None else ("rotor",)):
         a = np.asarray(getattr(s, fld))
         bad = ~np.all(np.isfinite(a.reshape(-1, a.shape[-1])), axis=0)
         if bad.any():
@@ -132,7 +142,14 @@ def validate_state_batch(s: State, name="s0"):
 
 
 def validate_params_batch(p: QuadParams):
-    """Every vehicle of batched (batch last) params, vectorized; raises naming the first bad one."""
+    """Every vehicle of batched (batch last) params, vectorized; raises naming the first bad one.
+    A Plant: its nominal and actual params and its plant values."""
+    if isinstance(p, Plant):
+        validate_params_batch(p.nominal)
+        if p.actual is not None:
+            validate_params_batch(p.actual)
+        _plant_values(p)
+        return
     _float_dtypes(p, "params")
     if not _concrete(p.m, p.J, p.d, p.c_tf, p.g):
         return
@@ -183,8 +200,12 @@ def validate_gains_batch(k: Gains):
 
 
 def validate_params(p: QuadParams):
+    """One vehicle's params: a QuadParams, or a Plant (its nominal and actual QuadParams,
+    and its plant values)."""
+    if isinstance(p, Plant):
+        return validate_plant(p)
     if not isinstance(p, QuadParams):
-        raise TypeError(f"params must be a geoquad_jax.QuadParams, got {type(p).__name__}")
+        raise TypeError(f"params must be a geoquad_jax.QuadParams or a geoquad_jax.Plant, got {type(p).__name__}")
     for fld in ("m", "d", "c_tf", "g"):
         _shape(f"params.{fld}", getattr(p, fld), ())
     _shape("params.J", p.J, (3, 3))
@@ -212,6 +233,59 @@ def validate_params(p: QuadParams):
     ev = np.linalg.eigvalsh(0.5 * (J + J.T))
     if ev.min() <= 0:
         raise ValueError(f"params.J (inertia) must be positive definite, eigenvalues {ev}")
+
+
+#: (field, shape of one vehicle, rule) of a Plant's optional values
+_PLANT_VALUES = (
+    ("tau", (), "finite and > 0"),
+    ("f_min", (), "finite and >= 0"),
+    ("force", (3,), "finite"),
+    ("moment", (3,), "finite"),
+    ("gust", (3,), "finite and >= 0"),
+    ("gust_time", (), "finite and > 0"),
+    ("noise", (4,), "finite and >= 0"),
+    ("seed", (), "a uint32"),
+)
+
+
+def _plant_values(pl):
+    """A Plant's optional values, where concrete (any batch axes after the shape of one vehicle)."""
+    for fld, _, rule in _PLANT_VALUES:
+        a = getattr(pl, fld)
+        if a is None or not _concrete(a):
+            continue
+        _no_list(a, f"params.{fld}")
+        v = np.asarray(a)
+        if fld == "seed":
+            if v.dtype != np.uint32:
+                raise TypeError(f"params.seed (the Plant's) must be uint32, got {v.dtype} (plant.sample_seed)")
+            continue
+        ok = np.isfinite(v)
+        if ">" in rule:
+            ok &= (v > 0) if "> 0" in rule else (v >= 0)
+        if not np.all(ok):
+            raise ValueError(f"params.{fld} (the Plant's) must be {rule}, got {v}")
+
+
+def validate_plant(pl):
+    """A single-vehicle Plant: its QuadParams (nominal, actual), the shapes and values of its
+    optional parts; gust and noise need the seed (errors name the field)."""
+    if not isinstance(pl.nominal, QuadParams):
+        raise TypeError(f"params.nominal (a Plant's) must be a QuadParams, got {type(pl.nominal).__name__}")
+    validate_params(pl.nominal)
+    if pl.actual is not None:
+        if not isinstance(pl.actual, QuadParams):
+            raise TypeError(f"params.actual (a Plant's) must be a QuadParams or None, got {type(pl.actual).__name__}")
+        validate_params(pl.actual)
+    for fld, shape, _ in _PLANT_VALUES:
+        if getattr(pl, fld) is not None:
+            _shape(f"params.{fld}", getattr(pl, fld), shape)
+    if (pl.gust is None) != (pl.gust_time is None):
+        raise ValueError("params.gust and params.gust_time (a Plant's) go together: give both or neither")
+    if (pl.gust is not None or pl.noise is not None) and pl.seed is None:
+        raise ValueError("params.gust / params.noise (a Plant's) need params.seed (uint32; plant.sample_seed)")
+    _float_dtypes(pl, "params")
+    _plant_values(pl)
 
 
 def validate_gains(k: Gains):
@@ -307,6 +381,17 @@ def input_flags(s: State, p: QuadParams, k: Gains | None = None):
     FLAG_BAD_INITIAL_R, FLAG_BAD_PARAMS (m <= 0, g <= 0, J not SPD, d or c_tf zero, anything
     non-finite), FLAG_BAD_GAINS (a gain not finite and > 0), FLAG_NONFINITE (a non-finite
     initial state: the sample is frozen from the start)."""
+    if isinstance(p, Plant):  # the nominal and actual params, and the plant's values
+        fl = input_flags(s, p.nominal, k)
+        if p.actual is not None:
+            fl = fl | input_flags(s, p.actual)
+        ok = jnp.asarray(True)
+        for fld in ("tau", "f_min", "force", "moment", "gust", "gust_time", "noise"):
+            a = getattr(p, fld)
+            if a is not None:
+                good = jnp.isfinite(a) & (a > 0) if fld in ("tau", "gust_time") else jnp.isfinite(a)
+                ok = ok & jnp.all(good)
+        return (fl | jnp.where(ok, 0, FLAG_BAD_PARAMS)).astype(jnp.int32)
     dtype = s.x.dtype
     tol = rotation_tol(dtype)
     R = s.R
@@ -328,6 +413,8 @@ def input_flags(s: State, p: QuadParams, k: Gains | None = None):
         & jnp.all(jnp.isfinite(s.omega))
         & jnp.all(jnp.isfinite(R))
     )
+    if s.rotor is not None:
+        fin_s = fin_s & jnp.all(jnp.isfinite(s.rotor))
     fl = (
         jnp.where(badR, FLAG_BAD_INITIAL_R, 0)
         | jnp.where(badp, FLAG_BAD_PARAMS, 0)
