@@ -22,7 +22,15 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["add_vehicle_options", "vehicle_from_args", "vehicle_lines", "gain_value", "NO_LIMIT"]
+__all__ = [
+    "add_vehicle_options",
+    "vehicle_from_args",
+    "vehicle_lines",
+    "gain_value",
+    "NO_LIMIT",
+    "add_plant_options",
+    "plant_from_args",
+]
 
 from .vehicles import GAIN_NAMES
 
@@ -141,3 +149,122 @@ def vehicle_lines(record) -> list:
     from . import vehicles
 
     return [vehicles.describe(record)] + ["  " + s for s in vehicles.source_lines(record)]
+
+
+# --------------------------------------------------------------------------------------
+# the plant apart from the controller (geoquad_jax._plant.PlantSpec)
+
+
+def _numbers(n):
+    def parse(s):
+        parts = str(s).split(",")
+        if len(parts) != n:
+            raise argparse.ArgumentTypeError(f"expected {n} numbers 'a,b,...', got {s!r}")
+        try:
+            vals = tuple(float(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {n} numbers, got {s!r}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise argparse.ArgumentTypeError(f"expected finite numbers, got {s!r}")
+        return vals
+
+    return parse
+
+
+def _nonneg(s) -> float:
+    try:
+        v = float(s)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {s!r}")
+    return v
+
+
+#: option -> PlantSpec field
+PLANT_OPTIONS = {
+    "mixer": "mixer",
+    "rotor_tau": "tau",
+    "rotor_min": "f_min",
+    "plant_mass": "mass_scale",
+    "plant_inertia": "inertia_scale",
+    "plant_mass_spread": "mass_spread",
+    "plant_inertia_spread": "inertia_spread",
+    "disturbance_force": "force",
+    "disturbance_moment": "moment",
+    "gust": "gust",
+    "gust_time": "gust_time",
+    "sensor_noise": "noise",
+    "plant_seed": "seed",
+}
+
+
+def add_plant_options(parser):
+    """Register the plant group (all off by default: the vehicle flown is the controller's
+    model, rotors respond instantly and are clipped one by one)."""
+    g = parser.add_argument_group("plant apart from the controller (all off by default)")
+    g.add_argument(
+        "--mixer",
+        choices=("clip", "prioritized"),
+        default=None,
+        help="rotor mixer at the rotor limits: clip each rotor thrust (default) or prioritized (roll/pitch, then "
+        "yaw, then collective thrust gives way)",
+    )
+    g.add_argument("--rotor-tau", type=_positive, default=None, metavar="S", help="rotor lag time constant [s]")
+    g.add_argument("--rotor-min", type=_nonneg, default=None, metavar="F", help="lower rotor thrust limit [N]")
+    g.add_argument("--plant-mass", type=_positive, default=None, metavar="S", help="actual mass = S x the model's")
+    g.add_argument("--plant-inertia", type=_positive, default=None, metavar="S", help="actual J = S x the model's")
+    g.add_argument(
+        "--plant-mass-spread",
+        type=float,
+        default=None,
+        metavar="W",
+        help="per sample, the actual mass scale times a factor uniform on [1-W, 1+W]",
+    )
+    g.add_argument("--plant-inertia-spread", type=float, default=None, metavar="W", help="likewise for the inertia")
+    g.add_argument(
+        "--disturbance-force",
+        type=_numbers(3),
+        default=None,
+        metavar="FX,FY,FZ",
+        help="constant force, inertial frame (e3 down) [N]",
+    )
+    g.add_argument(
+        "--disturbance-moment",
+        type=_numbers(3),
+        default=None,
+        metavar="MX,MY,MZ",
+        help="constant moment, body frame [N m]",
+    )
+    g.add_argument("--gust", type=_numbers(3), default=None, metavar="SX,SY,SZ", help="gust force std per axis [N]")
+    g.add_argument("--gust-time", type=_positive, default=None, metavar="T", help="gust correlation time [s]")
+    g.add_argument(
+        "--sensor-noise",
+        type=_numbers(4),
+        default=None,
+        metavar="SX,SV,SR,SO",
+        help="sensor noise std on position [m], velocity [m/s], attitude [rad], angular velocity [rad/s]",
+    )
+    g.add_argument("--plant-seed", type=int, default=None, metavar="N", help="seed of the gusts, noise and spreads")
+    return g
+
+
+def plant_from_args(args):
+    """The :class:`~geoquad_jax._plant.PlantSpec` of the options of :func:`add_plant_options`,
+    or None when none is given (the model itself).  A bad combination is a CLIError naming
+    the options."""
+    from ._plant import PlantSpec
+    from .cli import CLIError
+
+    kw = {field: getattr(args, opt) for opt, field in PLANT_OPTIONS.items() if getattr(args, opt, None) is not None}
+    if not kw:
+        return None
+    if "gust_time" in kw and "gust" not in kw:
+        kw["gust"] = (0.0, 0.0, 0.0)
+    if "gust" in kw and "gust_time" not in kw:
+        raise CLIError("--gust needs --gust-time (the correlation time)")
+    try:
+        spec = PlantSpec(**kw)
+    except (TypeError, ValueError) as err:
+        raise CLIError(f"plant options: {err}") from err
+    return None if spec.trivial else spec

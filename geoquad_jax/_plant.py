@@ -26,6 +26,7 @@ handles).  :func:`sample_seed` gives sample ``i`` of a study its seed from the s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -51,6 +52,7 @@ __all__ = [
     "nominal_params",
     "cast_params",
     "actual_params",
+    "PlantSpec",
 ]
 
 Array = Any
@@ -261,3 +263,144 @@ def initial_rotors(s0: State, params, motor_limit=None) -> State:
         fh = jnp.minimum(fh, motor_limit)
     rotor = jnp.broadcast_to(jnp.asarray(fh, s0.x.dtype)[None], (4,) + tuple(np.shape(s0.x)[1:]))
     return s0.replace(rotor=rotor)
+
+
+# --------------------------------------------------------------------------------------
+# a study's plant: a host-side, JSON-able description that builds each sample's Plant
+
+_SPEC_VECS = {"force": 3, "moment": 3, "gust": 3, "noise": 4}
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantSpec:
+    """The plant of a study (basin, falsifier, tuner), as numbers that a manifest records;
+    :meth:`build` makes sample ``i``'s :class:`Plant` from the controller's params.
+
+    mixer: "clip" | "prioritized";  tau: rotor time constant [s] (None: instantaneous);
+    f_min: lower rotor limit [N] (None: 0);  mass_scale, inertia_scale: the actual m, J as
+    multiples of the nominal ones; mass_spread, inertia_spread: per sample, each scale times
+    a factor uniform on [1 - spread, 1 + spread] (drawn from ``seed`` and the sample index);
+    force (3,) [N], moment (3,) [N m]: constant disturbances; gust (3,) [N] with gust_time
+    [s]: the gust process of :func:`gust_force`; noise (4,): the sensor noise of
+    :func:`measured_state`; seed: the study's plant seed (sample i's seed is
+    :func:`sample_seed` (seed, i)).  The default is the trivial plant (= the model)."""
+
+    mixer: str = "clip"
+    tau: float | None = None
+    f_min: float | None = None
+    mass_scale: float = 1.0
+    inertia_scale: float = 1.0
+    mass_spread: float = 0.0
+    inertia_spread: float = 0.0
+    force: tuple | None = None
+    moment: tuple | None = None
+    gust: tuple | None = None
+    gust_time: float | None = None
+    noise: tuple | None = None
+    seed: int = 0
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        if self.mixer not in MIXERS:
+            raise ValueError(f"plant mixer must be one of {MIXERS}, got {self.mixer!r}")
+        for name, lo, strict in (("tau", 0, True), ("f_min", 0, False), ("gust_time", 0, True)):
+            v = getattr(self, name)
+            if v is not None:
+                v = float(v)
+                if not (math.isfinite(v) and (v > lo if strict else v >= lo)):
+                    raise ValueError(f"plant {name} must be finite and {'>' if strict else '>='} {lo}, got {v}")
+                set_(name, v)
+        for name in ("mass_scale", "inertia_scale"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"plant {name} must be finite and > 0, got {v}")
+            set_(name, v)
+        for name in ("mass_spread", "inertia_spread"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and 0 <= v < 1):
+                raise ValueError(f"plant {name} must be in [0, 1), got {v}")
+            set_(name, v)
+        for name, n in _SPEC_VECS.items():
+            v = getattr(self, name)
+            if v is not None:
+                v = tuple(float(a) for a in np.atleast_1d(np.asarray(v, np.float64)))
+                if len(v) != n or not all(math.isfinite(a) for a in v):
+                    raise ValueError(f"plant {name} must be {n} finite numbers, got {getattr(self, name)!r}")
+                if name in ("gust", "noise") and min(v) < 0:
+                    raise ValueError(f"plant {name} must be >= 0, got {v}")
+                set_(name, v)
+        if (self.gust is None) != (self.gust_time is None):
+            raise ValueError("plant gust and gust_time go together (both or neither)")
+        if isinstance(self.seed, bool) or not 0 <= int(self.seed) < 2**32:
+            raise ValueError(f"plant seed must be an integer in [0, 2**32), got {self.seed!r}")
+        set_("seed", int(self.seed))
+
+    @property
+    def trivial(self) -> bool:
+        """Whether this is the model itself (then studies pass plain params: today's program)."""
+        return self == PlantSpec(seed=self.seed)
+
+    @property
+    def mismatched(self) -> bool:
+        return (self.mass_scale, self.inertia_scale, self.mass_spread, self.inertia_spread) != (1.0, 1.0, 0.0, 0.0)
+
+    def to_dict(self) -> dict:
+        return {
+            f.name: (list(v) if isinstance(v, tuple) else v)
+            for f in dataclasses.fields(self)
+            for v in [getattr(self, f.name)]
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PlantSpec:
+        return cls(**d)
+
+    def describe(self) -> str:
+        parts = [f"mixer {self.mixer}"]
+        if self.tau is not None:
+            parts.append(f"rotor lag tau = {self.tau:g} s")
+        if self.f_min is not None:
+            parts.append(f"f_min = {self.f_min:g} N")
+        if self.mismatched:
+            parts.append(
+                f"actual m x {self.mass_scale:g} (+-{self.mass_spread:g}), J x {self.inertia_scale:g} "
+                f"(+-{self.inertia_spread:g})"
+            )
+        for name in ("force", "moment", "gust", "noise"):
+            if getattr(self, name) is not None:
+                parts.append(f"{name} {list(getattr(self, name))}")
+        if self.gust_time is not None:
+            parts.append(f"gust time {self.gust_time:g} s")
+        return ", ".join(parts)
+
+    def build(self, nominal: QuadParams, index=0) -> Plant:
+        """Sample ``index``'s Plant (one vehicle; traceable in ``index``, vmap it for a batch)
+        around the controller's ``nominal`` params, in their dtype."""
+        dt = jnp.result_type(nominal.m)
+        seed = sample_seed(self.seed, index)
+        arr = lambda v: None if v is None else jnp.asarray(v, dt)  # noqa: E731
+        actual = None
+        if self.mismatched:
+
+            def factor(spread, stream):
+                if spread == 0:
+                    return 1.0
+                return 1.0 + spread * (2.0 * _uniform(_mix(seed, 3, stream), dt) - 1.0)
+
+            sm = self.mass_scale * factor(self.mass_spread, 0)
+            sJ = self.inertia_scale * factor(self.inertia_spread, 1)
+            actual = nominal.replace(m=nominal.m * sm, J=nominal.J * sJ)
+        random = self.gust is not None or self.noise is not None
+        return Plant(
+            nominal=nominal,
+            actual=actual,
+            tau=arr(self.tau),
+            f_min=arr(self.f_min),
+            force=arr(self.force),
+            moment=arr(self.moment),
+            gust=arr(self.gust),
+            gust_time=arr(self.gust_time),
+            noise=arr(self.noise),
+            seed=seed if random else None,
+            mixer=self.mixer,
+        )

@@ -67,7 +67,7 @@ def _split_address(s):
 
 
 def add_parser(subparsers):
-    from .._cli_options import add_vehicle_options
+    from .._cli_options import add_plant_options, add_vehicle_options
     from .._integrators import INTEGRATORS
     from ..cli import add_common, add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
 
@@ -114,6 +114,7 @@ def add_parser(subparsers):
     p.add_argument("--no-plots", action="store_true")
     add_format(p)
     add_vehicle_options(p)
+    add_plant_options(p)
     p.add_argument("--no-progress", action="store_true")
     d = p.add_argument_group("several processes (jax.distributed)")
     d.add_argument(
@@ -315,9 +316,10 @@ def run(args) -> int:
     pc = args.num_processes if args.coordinator else 1
     pi = args.process_id if args.coordinator else 0
     _check_manifests(args.out, pi, pc, args.overwrite)
-    from .._cli_options import vehicle_from_args, vehicle_lines
+    from .._cli_options import plant_from_args, vehicle_from_args, vehicle_lines
 
     params, gains, motor_limit, vrec = vehicle_from_args(args)
+    plant = plant_from_args(args)
 
     _set_host_devices(n_host, explicit=bool(args.host_devices))
     import jax
@@ -343,6 +345,7 @@ def run(args) -> int:
         params=params,
         gains=gains,
         dtype="float64" if args.x64 else "float32",
+        plant=plant,
     )
     print(
         f"geoquad basin: {cfg.mode} mode, {cfg.n_samples} samples, {cfg.n_steps} steps of {cfg.dt:g} s, "
@@ -352,6 +355,8 @@ def run(args) -> int:
     )
     for line in vehicle_lines(vrec):
         print(f"  {line}", file=sys.stderr)
+    if cfg.plant is not None:
+        print(f"  plant: {cfg.plant.describe()}", file=sys.stderr)
     res = run_study(
         cfg,
         args.out,

@@ -562,9 +562,11 @@ def _const_value(fn):
 
 def _structural(cfg: BasinConfig):
     """None, or why the argument does not cover this study."""
-    extra = sorted({f.name for f in dataclasses.fields(cfg)} - _KNOWN_FIELDS)
+    extra = sorted({f.name for f in dataclasses.fields(cfg)} - _KNOWN_FIELDS - {"plant"})
     if extra:
         return f"BasinConfig has fields the rule was not checked against: {extra}"
+    if getattr(cfg, "plant", None) is not None:
+        return "a plant apart from the model (mixer, rotor lag, mismatch or disturbance): the argument assumes plant = model"
     if cfg.integrator not in INTEGRATORS_OK:
         return f"integrator {cfg.integrator!r}: the margin is meant for the 4th-order ones {INTEGRATORS_OK}"
     man = cfg.command

@@ -639,10 +639,10 @@ def sample_trajectories(config: BasinConfig, indices, save_every: int | None = N
             save_every -= 1
     ic = sample_initial_conditions(config, np.asarray(indices))
     p, k = _study.cast_params(config)
-    sim = lambda s0: simulate(
+    sim = lambda s0, i: simulate(
         s0,
         config.command,
-        p,
+        _study.sample_plant(config, p, i),
         k,
         dt=config.dt,
         t_final=config.t_final,  # noqa: E731
@@ -650,4 +650,4 @@ def sample_trajectories(config: BasinConfig, indices, save_every: int | None = N
         save_every=save_every,
         motor_limit=config.motor_limit,
     )
-    return jax.vmap(sim)(ic.state)
+    return jax.vmap(sim)(ic.state, jnp.asarray(np.asarray(indices), jnp.int32))

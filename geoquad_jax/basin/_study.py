@@ -40,6 +40,7 @@ import numpy as np
 
 from .._commands import MODE_NAMES, AttitudeCommand, Constant, VelocityCommand
 from .._maneuver import Maneuver, as_maneuver
+from .._plant import initial_rotors
 from .._step import make_step
 from .._types import Gains, QuadParams, _pytree
 from .._validate import real_number, validate_gains, validate_params, validate_time
@@ -192,6 +193,9 @@ class BasinConfig:
     params, gains: QuadParams / Gains (None: the paper's, Section 7, mass-scaled gains).
     command: a command or Maneuver of the study's mode (None: :func:`default_command`).
     dtype: "float32" (throughput) or "float64" (needs jax_enable_x64).
+    plant: a :class:`~geoquad_jax._plant.PlantSpec` (or its dict) of the vehicle flown apart
+    from the controller's ``params``: mixer, rotor lag, mismatch (sampled per sample),
+    disturbances, gusts, sensor noise; None (or the trivial spec): the model itself.
     """
 
     mode: str = "attitude"
@@ -223,6 +227,7 @@ class BasinConfig:
     gains: Any = None
     command: Any = None
     dtype: str = "float32"
+    plant: Any = None
 
     def __post_init__(self):
         from .._integrators import INTEGRATORS
@@ -289,6 +294,13 @@ class BasinConfig:
             validate_gains(k)
         set_("params", p)
         set_("gains", k)
+        if self.plant is not None:
+            from .._plant import PlantSpec
+
+            spec = PlantSpec.from_dict(self.plant) if isinstance(self.plant, dict) else self.plant
+            if not isinstance(spec, PlantSpec):
+                raise TypeError(f"plant must be a PlantSpec, its dict or None, got {type(self.plant).__name__}")
+            set_("plant", None if spec.trivial else spec)
         object.__setattr__(
             self, "_user_command", self.command is not None and not isinstance(self.command, _DefaultCommand)
         )
@@ -356,6 +368,10 @@ class BasinConfig:
                 v = list(v)
             elif f.name in _FALL_KEYS and v is None:
                 continue  # no workspace rule (a study from before the FELL class): not recorded, as then
+            elif f.name == "plant":
+                if v is None:
+                    continue  # the model itself: recorded as before plants existed (same key)
+                v = v.to_dict()
             d[f.name] = v
         d["command_fingerprint"] = command_fingerprint_of(d["command"])
         return d
@@ -414,7 +430,7 @@ class BasinConfig:
         return cfg
 
     def __repr__(self):
-        skip = ("params", "gains", "command")
+        skip = ("params", "gains", "command", "plant")
         body = ", ".join(f"{f.name}={getattr(self, f.name)!r}" for f in dataclasses.fields(self) if f.name not in skip)
         return f"BasinConfig({body})"
 
@@ -622,7 +638,8 @@ def _initial(config: BasinConfig):
 
     def init(index, p, k):
         ic = _sampling.sample_one(jax.random.key(seed), index, **skw)
-        out0, _, _ = step.sample(ic.state, jnp.asarray(0, jnp.int32), p, k)
+        pl = sample_plant(cfg, p, index)
+        out0, _, _ = step.sample(initial_rotors(ic.state, pl, cfg.motor_limit), jnp.asarray(0, jnp.int32), pl, k)
         return ic, out0
 
     return init
@@ -679,7 +696,8 @@ def make_sample_fn(config: BasinConfig):
 
     def fn(index, p, k):
         ic, out0 = init(index, p, k)
-        summ, eN = rollout(config.command, ic.state, p, k, summary, **_rollout_kw(config))
+        pl = sample_plant(config, p, index)
+        summ, eN = rollout(config.command, ic.state, pl, k, summary, **_rollout_kw(config))
         return _results(ic, out0, summ, eN, lambda a: jnp.sqrt(jnp.sum(a * a)))
 
     return fn
@@ -700,20 +718,34 @@ def make_chunk_fn(config: BasinConfig, layout: str = "soa", min_fanout: int | No
     step = make_step(cfg.command, cfg.dt, cfg.integrator, cfg.motor_limit)
     sample = jax.vmap(lambda i: _sampling.sample_one(jax.random.key(cfg.seed), i, **skw), in_axes=-1, out_axes=-1)
     # the control at t = 0 in the rollout's layout: element-wise, independent of the batch size
+    pb = cfg.plant is not None  # a plant: each sample's own (params batched)
     control0 = batched(
-        lambda s, p, k: step.sample(s, jnp.asarray(0, jnp.int32), p, k)[0], (True, False, False), layout, 0
+        lambda s, p, k: step.sample(initial_rotors(s, p, cfg.motor_limit), jnp.asarray(0, jnp.int32), p, k)[0],
+        (True, pb, False),
+        layout,
+        0,
     )
     summary = basin_summary(config)
-    batch = Batch(layout=layout) if min_fanout is None else Batch(layout=layout, min_fanout=min_fanout)
+    kw = {} if min_fanout is None else dict(min_fanout=min_fanout)
+    batch = Batch(layout=layout, params=pb, **kw)
+    plants = jax.vmap(lambda p, i: sample_plant(cfg, p, i), in_axes=(None, -1), out_axes=-1)
 
     def fn(indices, p, k):
         ic = sample(indices)
+        if pb:
+            p = plants(p, indices)
         out0 = control0(ic.state, p, k)
         summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
         return _results(ic, out0, summ, eN, nrm)
 
     return fn
+
+
+def sample_plant(cfg: BasinConfig, p, index):
+    """The params the rollout of sample ``index`` gets: ``p`` itself without a plant, else the
+    study's Plant of that sample (its seed and sampled mismatch from the index)."""
+    return p if cfg.plant is None else cfg.plant.build(p, index)
 
 
 def cast_params(cfg: BasinConfig):
