@@ -111,10 +111,11 @@ def add_parser(subparsers):
         "rebuilt (checked against the result's command_fingerprint), any other command is refused",
     )
     p.add_argument("--no-figure", action="store_true")
-    from ._cli_options import add_vehicle_options
+    from ._cli_options import add_plant_options, add_vehicle_options
 
     add_format(p)
     add_vehicle_options(p)
+    add_plant_options(p)
     add_common(p, out_default="falsify_out")
     p.set_defaults(func=run)
     return p
@@ -124,7 +125,7 @@ _DEFAULT_REGION = {"attitude": "prop1", "position": "prop4", "velocity": "prop7"
 
 
 def _config(args, params, gains, motor_limit):
-
+    from ._cli_options import plant_from_args
     from .falsify import FalsifyConfig, Region, region_mode
 
     kind = args.region or _DEFAULT_REGION[args.mode]
@@ -168,6 +169,7 @@ def _config(args, params, gains, motor_limit):
         w_div=args.w_div,
         seed=args.seed,
         dtype="float64" if args.x64 else "float32",
+        plant=plant_from_args(args),
     )
 
 
@@ -223,6 +225,7 @@ def _replay(args):
             motor_limit=c["motor_limit"],
             psi1=c["psi1"],
             dtype=c["dtype"],
+            plant=c.get("plant"),
             command_fingerprint=fp,  # checked before anything runs
             **c.get("tolerances", {}),
         )

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from ._dynamics import dynamics, saturate_wrench
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, as_maneuver
-from ._plant import Plant, measured_state, plant_dynamics, plant_wrench
+from ._plant import Plant, initial_rotors, measured_state, plant_dynamics, plant_wrench
 from ._types import FLAG_MOTOR_SATURATED, FLAG_NONFINITE, Gains, QuadParams, State
 
 __all__ = ["make_step", "closed_loop", "applied_control"]
@@ -87,6 +87,7 @@ class _Step:
 
     def sample(self, s: State, n, p: QuadParams, k: Gains):
         m = self.maneuver
+        s = initial_rotors(s, p, self.motor_limit)  # (a Plant with a rotor lag, from a state without rotors)
         idx = m.segment_index(jnp.maximum(jnp.asarray(n, jnp.int32) - 1, 0), self.dt)
         out = applied_control(m, s, self._t(n, s.x.dtype), idx, p, k, self.motor_limit, n)
         return out, idx, m.mode_at(idx)

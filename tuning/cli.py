@@ -105,6 +105,9 @@ def add_parser(subparsers):
         "the vehicle the tasks fly and the gains the tuner starts from; with a rotor limit (the vehicle's, or "
         "--motor-limit) every training and evaluation rollout clips each rotor thrust to [0, F]"
     )
+    from geoquad_jax._cli_options import add_plant_options
+
+    add_plant_options(p)
     from .basin_task import add_arguments as _basin_arguments
 
     _basin_arguments(p)
@@ -151,6 +154,13 @@ def _vehicle(args):
 def run(args):
     _check(args)
     params_h, gains_h, motor_limit, vrec = _vehicle(args)
+    from geoquad_jax._cli_options import plant_from_args
+
+    plant = plant_from_args(args)
+    if plant is not None and args.task == "basin":
+        from geoquad_jax.cli import CLIError
+
+        raise CLIError("the plant options apply to the maneuver tasks, not (yet) to --task basin")
     if args.task == "basin":  # --task basin: geoquad_tuning.basin_task
         from .basin_task import run_cli
 
@@ -209,6 +219,10 @@ def run(args):
         max_deg=args.max_deg,
         params=params,
     )
+    if plant is not None:  # every rollout flies its own plant (the certificates keep the model)
+        from .scenarios import with_plant
+
+        train, val = with_plant(train, plant, 0), with_plant(val, plant, 1)
     cfg = TuneConfig(
         iterations=args.iterations,
         lr=args.lr,
@@ -237,6 +251,7 @@ def run(args):
         "task": args.task,
         "vehicle": vrec,
         "motor_limit": ml,
+        "plant": None if plant is None else plant.to_dict(),
         "speeds": args.speed,
         "per_axis": per_axis,
         "certified": args.certified,

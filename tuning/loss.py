@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 import geoquad_jax as gq
+from geoquad_jax._plant import cast_params, nominal_params
 from geoquad_jax._types import VEHICLE_VALUES
 from geoquad_jax._validate import validate_time
 
@@ -106,7 +107,7 @@ def loss_summary(weights: Weights, n_steps: int):
 
     def update(c, info):
         acc, accx, fmax, Mmax, fimin, fimax = c
-        out, p = info.out, info.params
+        out, p = info.out, nominal_params(info.params)  # (a Plant: the controller's model)
         ex2 = jnp.sum(out.ex**2)
         mg = p.m * p.g
         u2 = (EFFORT_F * (out.f - mg) / mg) ** 2 + jnp.sum(out.M**2) * (EFFORT_M / (mg * p.d)) ** 2
@@ -149,7 +150,7 @@ def _group_loss(group, dt, weights: Weights, remat: bool, integrator, layout, mo
         return gq.rollout(
             last(man),
             cast(last(s0)),
-            cast(last(p)),
+            cast_params(last(p), dtype),
             k,
             summary,
             dt=dt,
@@ -224,10 +225,12 @@ def make_task_loss(
 
 
 def task_data(groups, dtype=None):
-    """The batched (maneuver, s0, params) of each group, cast to ``dtype``."""
+    """The batched (maneuver, s0, params) of each group, cast to ``dtype`` (params: the
+    group's Plant where it has one, ``scenarios.with_plant``)."""
     dtype = dtype if dtype is not None else jnp.result_type(float)
     cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
-    return tuple((cast(g.maneuver), cast(g.s0), cast(g.params)) for g in groups)
+    p = lambda g: g.params if getattr(g, "plant", None) is None else g.plant  # noqa: E731
+    return tuple((cast(g.maneuver), cast(g.s0), cast_params(p(g), dtype)) for g in groups)
 
 
 def make_value_and_grad(f, mode="forward"):

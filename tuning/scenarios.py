@@ -14,6 +14,7 @@ nothing to tune.)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -51,6 +52,7 @@ class Group:
     labels: list = field(default_factory=list)
     B: float = 0.0  # eq. (25) bound over the group (max over instances), for certificates
     ev0: float = 0.0  # max ||e_v(0)|| over the group
+    plant: Any = None  # a geoquad_jax.Plant per instance (batched on axis 0) the rollouts fly; None: params
 
     @property
     def size(self) -> int:
@@ -217,6 +219,18 @@ def group_B(g: Group) -> float:
         p_i = jax.tree_util.tree_map(lambda a: a[i], g.params)
         best = max(best, cert.required_B(man_i, p_i, g.t_final, dt=g.t_final / 200))
     return best
+
+
+def with_plant(groups, spec, split: int = 0):
+    """The groups with each instance flying its own Plant of ``spec`` (a PlantSpec) around
+    the instance's params (the controller's model, which the certificates keep using):
+    instance i of group j of split s is plant sample ``(s * 1000 + j) * 100000 + i``."""
+    out = []
+    for j, g in enumerate(groups):
+        idx = jnp.arange(g.size) + (split * 1000 + j) * 100000
+        pl = jax.vmap(spec.build)(g.params, idx)
+        out.append(dataclasses.replace(g, plant=pl))
+    return out
 
 
 def task_B(groups) -> float:

@@ -29,6 +29,7 @@ class Problem:
         self.bc = bc
         self.dtype = bc.jnp_dtype
         self.p, self.k = _study.cast_params(bc)
+        self.p = _study.sample_plant(bc, self.p, 0)  # a plant: one realization for every start
         self.man = bc.command
         self.step0 = make_step(self.man, bc.dt, bc.integrator, bc.motor_limit)
         self.region = cfg.region

@@ -118,6 +118,7 @@ class FalsifyConfig:
     seed: int = 0
     dtype: str = "float32"
     tolerances: dict = field(default_factory=dict)  # psi_tol, omega_tol, x_tol, v_tol, omega_div, x_div, v_div
+    plant: Any = None  # a PlantSpec (or its dict): the vehicle flown (every start: sample 0's plant)
 
     def __post_init__(self):
         if self.region.certified and region_mode(self.region.kind) != self.mode:
@@ -160,6 +161,7 @@ class FalsifyConfig:
             command=self.command,
             dtype=self.dtype,
             omega_max=0.0,
+            plant=self.plant,
             **self.tolerances,
         )
 
@@ -172,8 +174,10 @@ class FalsifyConfig:
         d = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name not in ("region", "command", "params", "gains")
+            if f.name not in ("region", "command", "params", "gains", "plant")
         }
+        if "plant" in b:  # a plant apart from the model (absent: the model, as before plants)
+            d["plant"] = b["plant"]
         d["region"] = self.region.to_dict()
         d["command"], d["params"], d["gains"] = b["command"], b["params"], b["gains"]
         d["command_fingerprint"] = b["command_fingerprint"]  # geoquad_jax.command_fingerprint, the study's dtype

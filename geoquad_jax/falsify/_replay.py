@@ -159,6 +159,7 @@ def replay(
     psi1: float = 0.9,
     dtype: str = "float32",
     command_fingerprint: str | None = None,
+    plant=None,
     **tolerances,
 ) -> dict:
     """Re-run one start through the basin study's summary and classifier: class, Psi(0),
@@ -181,6 +182,7 @@ def replay(
         psi1=psi1,
         dtype=dtype,
         tolerances=tolerances,
+        plant=plant,
     )
     bc = cfg.basin
     described = bc.to_dict()
@@ -192,6 +194,7 @@ def replay(
             f"{_study._labels(described['command'])}); pass the searched command as command="
         )
     p, k = _study.cast_params(bc)
+    p = _study.sample_plant(bc, p, 0)  # the falsifier's plant realization
     validate_state(s0, "s0")  # as simulate: shapes, dtypes, values as given ...
     s0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, bc.jnp_dtype), s0)
     validate_state(s0, "s0")  # ... and as the rollout sees them

@@ -10,7 +10,7 @@ run() {
   name=$1; shift
   echo "== $name: $* ($(date -u +%H:%M:%S); $(uptime | sed 's/.*load/load/'))" | tee -a $OUT/log.txt
   start=$(date +%s)
-  nice -n 10 geoquad basin $COMMON "$@" --overwrite --out $OUT/$name > $OUT/$name.out 2>&1
+  nice -n 10 ${GEOQUAD:-geoquad} basin $COMMON "$@" --overwrite --out $OUT/$name > $OUT/$name.out 2>&1
   end=$(date +%s)
   echo "   $name: $((end - start)) s wall ($(uptime | sed 's/.*load/load/'))" | tee -a $OUT/log.txt
 }
