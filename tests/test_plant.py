@@ -354,3 +354,117 @@ def test_plant_input_errors_name_the_field():
         gq.simulate(gq.State.hover(), HOVER, gq.Plant(nominal=P, noise=jnp.ones(4)), K, t_final=0.01)
     with pytest.raises(ValueError, match="mixer"):
         gq.Plant(nominal=P, mixer="best")
+
+
+# --------------------------------------------------------------------------------------
+# studies: the plant in the basin config, the options, the manifest
+
+
+def test_basin_config_records_the_plant_and_keeps_todays_key():
+    from geoquad_jax._plant import PlantSpec
+    from geoquad_jax.basin import BasinConfig
+
+    base = BasinConfig(n_samples=64)
+    assert BasinConfig(n_samples=64, plant=PlantSpec()).plant is None  # the model itself: today's key
+    assert BasinConfig(n_samples=64, plant=PlantSpec()).key() == base.key() and "plant" not in base.to_dict()
+    spec = PlantSpec(mixer="prioritized", tau=0.02, mass_spread=0.2, force=(0.0, 0.0, 1.0), seed=3)
+    cfg = BasinConfig(n_samples=64, motor_limit=15.0, plant=spec)
+    d = cfg.to_dict()
+    assert d["plant"]["tau"] == 0.02 and d["plant"]["mixer"] == "prioritized"
+    back = BasinConfig.from_dict(d)
+    assert back.plant == spec and back.key() == cfg.key()
+    assert (
+        BasinConfig(n_samples=64, motor_limit=15.0, plant=spec.__class__(**{**spec.to_dict(), "tau": 0.03})).key()
+        != cfg.key()
+    )
+    from geoquad_jax.basin._decide import decision_rule
+
+    assert not decision_rule(cfg).enabled and "plant" in decision_rule(cfg).reason
+
+
+def test_sampled_mismatch_depends_on_the_index_only():
+    from geoquad_jax._plant import PlantSpec
+
+    spec = PlantSpec(mass_scale=1.1, mass_spread=0.2, inertia_spread=0.2, seed=5)
+    idx = jnp.arange(2000)
+    pl = jax.vmap(spec.build, in_axes=(None, 0))(P, idx)
+    sm = np.asarray(pl.actual.m) / float(P.m)
+    sJ = np.asarray(pl.actual.J)[:, 0, 0] / float(P.J[0, 0])
+    assert np.all((sm >= 1.1 * 0.8) & (sm <= 1.1 * 1.2)) and np.all((sJ >= 0.8) & (sJ <= 1.2))
+    assert abs(sm.mean() - 1.1) < 0.01 and abs(np.corrcoef(sm, sJ)[0, 1]) < 0.1
+    np.testing.assert_allclose(np.asarray(pl.actual.J)[:, 1, 1] / float(P.J[1, 1]), sJ, rtol=1e-12)
+    one = spec.build(P, 1234)
+    assert float(one.actual.m) == float(pl.actual.m[1234])
+    assert pl.seed is None  # no random part: no seed carried
+
+
+def test_plant_options_give_a_spec():
+    import argparse
+
+    from geoquad_jax._cli_options import add_plant_options, plant_from_args
+    from geoquad_jax.cli import CLIError
+
+    ap = argparse.ArgumentParser()
+    add_plant_options(ap)
+    assert plant_from_args(ap.parse_args([])) is None
+    assert plant_from_args(ap.parse_args(["--mixer", "clip"])) is None  # = the model
+    spec = plant_from_args(
+        ap.parse_args(
+            "--mixer prioritized --rotor-tau 0.02 --plant-mass 1.2 --plant-inertia-spread 0.2 "
+            "--disturbance-force 1,0,-2 --gust 1,1,0.5 --gust-time 0.5 --sensor-noise 0.01,0.02,0.003,0.05 "
+            "--plant-seed 9".split()
+        )
+    )
+    assert (spec.mixer, spec.tau, spec.mass_scale, spec.inertia_spread, spec.force) == (
+        "prioritized",
+        0.02,
+        1.2,
+        0.2,
+        (1.0, 0.0, -2.0),
+    )
+    assert spec.gust == (1.0, 1.0, 0.5) and spec.noise == (0.01, 0.02, 0.003, 0.05) and spec.seed == 9
+    with pytest.raises(CLIError, match="--gust-time"):
+        plant_from_args(ap.parse_args(["--gust", "1,1,1"]))
+    with pytest.raises(CLIError, match="mass_spread"):
+        plant_from_args(ap.parse_args(["--plant-mass-spread", "1.5"]))
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--disturbance-force", "1,2"])
+
+
+@pytest.mark.slow
+def test_basin_resume_refuses_another_plant(tmp_path):
+    from geoquad_jax._plant import PlantSpec
+    from geoquad_jax.basin import BasinConfig, run_study
+
+    spec = PlantSpec(mixer="prioritized", tau=0.02)
+    cfg = BasinConfig(n_samples=64, t_final=0.1, dt=5e-3, integrator="euler", motor_limit=15.0, plant=spec)
+    res = run_study(cfg, str(tmp_path), chunk_size=64, progress=False)
+    assert res.n == 64
+    other = cfg.replace(plant=PlantSpec(mixer="clip", tau=0.02))
+    with pytest.raises(ValueError, match="plant"):
+        run_study(other, str(tmp_path), resume=True, chunk_size=64, progress=False)
+    again = run_study(cfg, str(tmp_path), resume=True, chunk_size=64, progress=False)
+    assert again.n == 64
+
+
+@pytest.mark.slow
+def test_gradients_through_the_plant_match_finite_differences():
+    """Reverse-mode gradients of a final position through the rotor lag (w.r.t. tau), the gust
+    (w.r.t. its amplitude) and the actual mass, against float64 central differences."""
+    s0 = gq.State.hover(R=gq.so3.exp(jnp.array([0.3, -0.2, 0.1])), dtype=jnp.float64)
+    base = dict(nominal=P, seed=sample_seed(1, 0), gust_time=jnp.float64(0.3), force=jnp.zeros(3))
+
+    def final_x(tau, amp, m):
+        pl = gq.Plant(actual=P.replace(m=m), tau=tau, gust=amp * jnp.array([1.0, -1.0, 0.5]), **base)
+        tr = gq.rollout(HOVER, s0, pl, K, gq._rollout.final_summary(), dt=5e-3, n_steps=120, integrator="rk4")
+        return jnp.sum(tr.state.x * jnp.array([1.0, 2.0, 3.0])) + jnp.sum(tr.state.rotor)
+
+    args = (jnp.float64(0.02), jnp.float64(2.0), P.m * 1.1)
+    g = jax.jit(jax.grad(final_x, argnums=(0, 1, 2)))(*args)
+    f = jax.jit(final_x)
+    for i in range(3):
+        h = 1e-6 * float(args[i])
+        up = [a + h if j == i else a for j, a in enumerate(args)]
+        dn = [a - h if j == i else a for j, a in enumerate(args)]
+        fd = (float(f(*up)) - float(f(*dn))) / (2 * h)
+        assert abs(float(g[i]) - fd) <= 1e-5 * max(1.0, abs(fd)), (i, float(g[i]), fd)

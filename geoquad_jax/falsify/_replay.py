@@ -135,6 +135,8 @@ def state_snippet(s: dict, cfg: FalsifyConfig) -> str:
     except ValueError:
         command, note = "command=COMMAND, ", "  # COMMAND: the command the search ran (not rebuildable here)"
     tol = "".join(f", {n}={v!r}" for n, v in sorted(cfg.tolerances.items()))
+    if "plant" in b:  # the plant the search flew (a PlantSpec's dict)
+        tol += f", plant={b['plant']!r}"
     return (
         f"import numpy as np, geoquad_jax as gq; from geoquad_jax import falsify; "
         f"s0 = gq.State(x=np.{dt}({_fmt(s['x'])}), v=np.{dt}({_fmt(s['v'])}), "
