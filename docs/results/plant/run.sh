@@ -8,6 +8,7 @@ OUT=docs/results/plant
 COMMON="--mode position --samples 4096 --t-final 5 --dt 5e-3 --seed 0 --chunk-size 1024 --motor-limit 15 --no-progress --no-plots"
 run() {
   name=$1; shift
+  case " ${ONLY:-$name} " in *" $name "*) ;; *) return 0 ;; esac
   echo "== $name: $* ($(date -u +%H:%M:%S); $(uptime | sed 's/.*load/load/'))" | tee -a $OUT/log.txt
   start=$(date +%s)
   nice -n 10 ${GEOQUAD:-geoquad} basin $COMMON "$@" --overwrite --out $OUT/$name > $OUT/$name.out 2>&1
@@ -19,3 +20,7 @@ run lag_clip --rotor-tau 0.02
 run lag_prioritized --rotor-tau 0.02 --mixer prioritized
 run lag_clip_mismatch --rotor-tau 0.02 --plant-mass-spread 0.2 --plant-inertia-spread 0.2 --plant-seed 1
 run lag_prioritized_mismatch --rotor-tau 0.02 --mixer prioritized --plant-mass-spread 0.2 --plant-inertia-spread 0.2 --plant-seed 1
+# attitude mode (R_d = I, hover thrust; no position loop, so no FELL class): the moments alone
+COMMON="--mode attitude --samples 4096 --t-final 5 --dt 5e-3 --seed 0 --chunk-size 1024 --motor-limit 15 --no-progress --no-plots"
+run att_lag_clip --rotor-tau 0.02
+run att_lag_prioritized --rotor-tau 0.02 --mixer prioritized
