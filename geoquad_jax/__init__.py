@@ -18,7 +18,7 @@ from ._dynamics import (
 from ._fingerprint import command_fingerprint, segment_fingerprints
 from ._integrators import INTEGRATORS
 from ._maneuver import Maneuver, Segment
-from ._plant import Plant, gust_force, sample_seed
+from ._plant import Plant, PlantSpec, gust_force, sample_seed
 from ._rollout import Batch, SoAFallbackWarning, StepInfo, Summary, rollout
 from ._simulate import Trajectory, simulate
 from ._step import closed_loop, make_step
@@ -82,6 +82,7 @@ __all__ = [
     "rotor_commands",
     "MIXERS",
     "Plant",
+    "PlantSpec",
     "gust_force",
     "sample_seed",
     "INTEGRATORS",

@@ -210,42 +210,26 @@ def add_plant_options(parser):
         help="rotor mixer at the rotor limits: clip each rotor thrust (default) or prioritized (roll/pitch, then "
         "yaw, then collective thrust gives way)",
     )
-    g.add_argument("--rotor-tau", type=_positive, default=None, metavar="S", help="rotor lag time constant [s]")
-    g.add_argument("--rotor-min", type=_nonneg, default=None, metavar="F", help="lower rotor thrust limit [N]")
-    g.add_argument("--plant-mass", type=_positive, default=None, metavar="S", help="actual mass = S x the model's")
-    g.add_argument("--plant-inertia", type=_positive, default=None, metavar="S", help="actual J = S x the model's")
-    g.add_argument(
-        "--plant-mass-spread",
-        type=float,
-        default=None,
-        metavar="W",
-        help="per sample, the actual mass scale times a factor uniform on [1-W, 1+W]",
-    )
-    g.add_argument("--plant-inertia-spread", type=float, default=None, metavar="W", help="likewise for the inertia")
-    g.add_argument(
-        "--disturbance-force",
-        type=_numbers(3),
-        default=None,
-        metavar="FX,FY,FZ",
-        help="constant force, inertial frame (e3 down) [N]",
-    )
-    g.add_argument(
-        "--disturbance-moment",
-        type=_numbers(3),
-        default=None,
-        metavar="MX,MY,MZ",
-        help="constant moment, body frame [N m]",
-    )
-    g.add_argument("--gust", type=_numbers(3), default=None, metavar="SX,SY,SZ", help="gust force std per axis [N]")
-    g.add_argument("--gust-time", type=_positive, default=None, metavar="T", help="gust correlation time [s]")
-    g.add_argument(
-        "--sensor-noise",
-        type=_numbers(4),
-        default=None,
-        metavar="SX,SV,SR,SO",
-        help="sensor noise std on position [m], velocity [m/s], attitude [rad], angular velocity [rad/s]",
-    )
-    g.add_argument("--plant-seed", type=int, default=None, metavar="N", help="seed of the gusts, noise and spreads")
+    for flag, typ, metavar, what in (
+        ("--rotor-tau", _positive, "S", "rotor lag time constant [s]"),
+        ("--rotor-min", _nonneg, "F", "lower rotor thrust limit [N]"),
+        ("--plant-mass", _positive, "S", "actual mass = S x the model's"),
+        ("--plant-inertia", _positive, "S", "actual J = S x the model's"),
+        ("--plant-mass-spread", float, "W", "per sample, the actual mass scale times a factor uniform on [1-W, 1+W]"),
+        ("--plant-inertia-spread", float, "W", "likewise for the inertia"),
+        ("--disturbance-force", _numbers(3), "FX,FY,FZ", "constant force, inertial frame (e3 down) [N]"),
+        ("--disturbance-moment", _numbers(3), "MX,MY,MZ", "constant moment, body frame [N m]"),
+        ("--gust", _numbers(3), "SX,SY,SZ", "gust force std per axis [N] (with --gust-time)"),
+        ("--gust-time", _positive, "T", "gust correlation time [s]"),
+        (
+            "--sensor-noise",
+            _numbers(4),
+            "SX,SV,SR,SO",
+            "sensor noise std on position [m], velocity [m/s], attitude [rad], angular velocity [rad/s]",
+        ),
+        ("--plant-seed", int, "N", "seed of the gusts, noise and spreads (default 0)"),
+    ):
+        g.add_argument(flag, type=typ, default=None, metavar=metavar, help=what)
     return g
 
 

@@ -115,6 +115,14 @@ def add_parser(subparsers):
     add_format(p)
     add_vehicle_options(p)
     add_plant_options(p)
+    tg = p.add_argument_group(
+        "convergence tolerances (widen them with a disturbance, mismatch or noise: docs/basins.md)"
+    )
+    for name, default, unit in (("psi", 1e-4, ""), ("omega", 1e-2, " rad/s"), ("x", 1e-2, " m"), ("v", 1e-2, " m/s")):
+        what = {"psi": "Psi", "omega": "||e_Omega||", "x": "||e_x||", "v": "||e_v||"}[name]
+        tg.add_argument(
+            f"--{name}-tol", type=positive_float, default=default, help=f"{what} tolerance{unit} (default {default:g})"
+        )
     p.add_argument("--no-progress", action="store_true")
     d = p.add_argument_group("several processes (jax.distributed)")
     d.add_argument(
@@ -342,6 +350,10 @@ def run(args) -> int:
         v_radius=args.v_radius,
         motor_limit=motor_limit,
         psi1=args.psi1,
+        psi_tol=args.psi_tol,
+        omega_tol=args.omega_tol,
+        x_tol=args.x_tol,
+        v_tol=args.v_tol,
         params=params,
         gains=gains,
         dtype="float64" if args.x64 else "float32",

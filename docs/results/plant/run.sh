@@ -20,6 +20,10 @@ run lag_clip --rotor-tau 0.02
 run lag_prioritized --rotor-tau 0.02 --mixer prioritized
 run lag_clip_mismatch --rotor-tau 0.02 --plant-mass-spread 0.2 --plant-inertia-spread 0.2 --plant-seed 1
 run lag_prioritized_mismatch --rotor-tau 0.02 --mixer prioritized --plant-mass-spread 0.2 --plant-inertia-spread 0.2 --plant-seed 1
+# the same with x_tol widened past the hover offset of a 20 % mass error, 0.2 m g / kx = 0.123 m (docs/basins.md)
+MIS="--rotor-tau 0.02 --plant-mass-spread 0.2 --plant-inertia-spread 0.2 --plant-seed 1 --x-tol 0.15"
+run lag_clip_mismatch_xtol $MIS
+run lag_prioritized_mismatch_xtol $MIS --mixer prioritized
 # attitude mode (R_d = I, hover thrust; no position loop, so no FELL class): the moments alone
 COMMON="--mode attitude --samples 4096 --t-final 5 --dt 5e-3 --seed 0 --chunk-size 1024 --motor-limit 15 --no-progress --no-plots"
 run att_lag_clip --rotor-tau 0.02
