@@ -18,6 +18,10 @@ from geoquad_jax._plant import _GUST_Q, GUST_MODES, _mix, gust_force, sample_see
 P = gq.QuadParams.paper(jnp.float64)
 K = gq.Gains.paper(P)
 HOVER = maneuvers.hover()
+#: attitude mode, R_d = I, hover thrust f = m g (a cheaper program where the position loop is not the point)
+ATT = gq.Maneuver(
+    [gq.Segment(0.0, gq.AttitudeCommand(Rd=np.eye(3)), gq.AttitudeControl(thrust="hover"))], name="attitude R_d = I"
+)
 
 
 def _scaled(p, m=1.0, J=1.0):
@@ -30,15 +34,14 @@ def _scaled(p, m=1.0, J=1.0):
 
 def test_rotor_lag_step_response_is_first_order_rk4():
     """f_i' = (f_cmd_i - f_i) / tau from f_i(0) = 0 under a constant command f_cmd = m g / 4
-    (the hover command): f_i(t) = f_cmd (1 - exp(-t / tau)).  The airframe is made inert (a
-    huge actual mass and inertia, its weight cancelled by a constant force) so the command
-    stays constant; RK4's error on this linear ODE is O((dt/tau)^4) (about 1e-7 here), and the
+    (the hover command): f_i(t) = f_cmd (1 - exp(-t / tau)).  The command
+    stays constant (attitude mode with hover thrust: the command is m g / 4 per rotor at R = I,
+    whatever the vehicle's height); RK4's error on this linear ODE is O((dt/tau)^4) (about 1e-7 here), and the
     discrete solution is exactly f_cmd (1 - r^n) with r the RK4 stability polynomial at -dt/tau."""
-    tau, dt, big = 0.02, 1e-3, 1e12
-    act = P.replace(m=P.m * big, J=P.J * big)
-    pl = gq.Plant(nominal=P, actual=act, tau=jnp.float64(tau), force=jnp.array([0.0, 0.0, -float(act.m) * 9.81]))
+    tau, dt = 0.02, 1e-3
+    pl = gq.Plant(nominal=P, tau=jnp.float64(tau))
     s0 = gq.State.hover(dtype=jnp.float64).replace(rotor=jnp.zeros(4))
-    tr = gq.simulate(s0, HOVER, pl, K, dt=dt, t_final=0.06)
+    tr = gq.simulate(s0, ATT, pl, K, dt=dt, t_final=0.06)
     t = np.asarray(tr.t)
     f = np.asarray(tr.state.rotor)
     fc = float(P.m) * 9.81 / 4
@@ -162,18 +165,18 @@ def test_prioritized_order_roll_pitch_then_yaw():
     d = float(P.d)
     h = LIM / 2
     M = jnp.array([3 * h * 2 * d, -1.5 * h * 2 * d, 0.5])  # |b| = 3h, |a| = 1.5h: scale 1/3
-    out = prioritized_thrusts(jnp.float64(30.0), M, P, 0.0, LIM)
-    _, M2 = wrench_from_thrusts(out, P)
+    mix = jax.jit(lambda f, M, lo: wrench_from_thrusts(prioritized_thrusts(f, M, P, lo, LIM), P)[1])
+    M2 = mix(jnp.float64(30.0), M, 0.0)
     np.testing.assert_allclose(np.asarray(M2[:2]), np.asarray(M[:2]) / 3, rtol=1e-12)
     # pair (2, 4) spans [0, f_max], pair (1, 3) half of it: yaw keeps what the pair means allow
     np.testing.assert_allclose(float(M2[2]), (h / 4) * 4 * float(P.c_tf), rtol=1e-12)
     M = jnp.array([3 * h * 2 * d, -3 * h * 2 * d, 0.5])  # both pairs span [0, f_max]: no room for yaw
-    _, M2 = wrench_from_thrusts(prioritized_thrusts(jnp.float64(30.0), M, P, 0.0, LIM), P)
+    M2 = mix(jnp.float64(30.0), M, 0.0)
     np.testing.assert_allclose(np.asarray(M2[:2]), np.asarray(M[:2]) / 3, rtol=1e-12)
     assert abs(float(M2[2])) < 1e-12
     M = jnp.array([0.5 * h * 2 * d, 0.0, 5.0])  # roll feasible, yaw too large
-    out = prioritized_thrusts(jnp.float64(30.0), M, P, 1.0, LIM)
-    _, M2 = wrench_from_thrusts(out, P)
+    out = jax.jit(lambda f, M: prioritized_thrusts(f, M, P, 1.0, LIM))(jnp.float64(30.0), M)
+    M2 = mix(jnp.float64(30.0), M, 1.0)
     assert np.all((np.asarray(out) >= 1.0 - 1e-12) & (np.asarray(out) <= LIM + 1e-12))
     np.testing.assert_allclose(float(M2[0]), float(M[0]), rtol=1e-12)
     assert 0 < float(M2[2]) < 5.0
@@ -193,7 +196,7 @@ def test_prioritized_gradient_is_finite_at_zero_moment():
 @pytest.mark.parametrize("motor_limit", [None, 15.0])
 def test_trivial_plant_traces_to_todays_step(motor_limit):
     s = gq.State.hover(x=(0.1, -0.2, 0.3), dtype=jnp.float64)
-    step = gq.make_step(HOVER, 1e-3, "rk4", motor_limit)
+    step = gq.make_step(ATT, 1e-3, "rk4", motor_limit)
     n = jnp.int32(3)
     a = jax.make_jaxpr(lambda s, n, p, k: step(s, n, p, k))(s, n, P, K)
     b = jax.make_jaxpr(lambda s, n, p, k: step(s, n, p, k))(s, n, gq.Plant(nominal=P), K)
@@ -212,8 +215,8 @@ def test_plant_equal_to_model_is_bitwise_today(tilted, mixer_limit):
     path through the mixer and eq. 1): today's trajectory, bitwise with the per-rotor clip
     (the same operations), to rounding without a limit (eq. 1 inverted and applied again)."""
     kw = dict(dt=2e-3, t_final=0.4, integrator="euler", motor_limit=mixer_limit)
-    a = gq.simulate(tilted, HOVER, P, K, **kw)
-    c = gq.simulate(tilted, HOVER, gq.Plant(nominal=P, actual=P.replace(m=P.m + 0.0)), K, **kw)
+    a = gq.simulate(tilted, ATT, P, K, **kw)
+    c = gq.simulate(tilted, ATT, gq.Plant(nominal=P, actual=P.replace(m=P.m + 0.0)), K, **kw)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(c)):
         if mixer_limit is None:
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-12, atol=1e-12)
@@ -254,6 +257,21 @@ def _take(tree, sl):
     return jax.tree_util.tree_map(lambda a: a[..., sl], tree)
 
 
+def test_the_random_bits_do_not_depend_on_the_batch():
+    """The integer hash behind the noise and gusts of vehicle i at step n, through the
+    struct-of-arrays batching at two batch sizes and for one vehicle alone: bitwise equal."""
+    from geoquad_jax._rollout import batched
+
+    seeds = sample_seed(7, jnp.arange(70))
+    fn = jax.jit(batched(lambda sd, n: _mix(sd, 2, n, jnp.arange(12, dtype=jnp.uint32)), (True, False), "soa", 0))
+    a, b = np.asarray(fn(seeds, jnp.uint32(17))), np.asarray(fn(seeds[30:40], jnp.uint32(17)))
+    np.testing.assert_array_equal(a[..., 30:40], b)
+    np.testing.assert_array_equal(a[..., 33], np.asarray(_mix(seeds[33], 2, 17, jnp.arange(12, dtype=jnp.uint32))))
+    assert np.all(a != np.asarray(fn(seeds, jnp.uint32(18))))  # a new draw every step
+    assert len(np.unique(a)) == a.size
+
+
+@pytest.mark.slow
 def test_noise_and_gusts_are_functions_of_seed_and_step_only():
     """The sensor noise of vehicle i at step n and its gust at time t, through the library's
     batching (struct-of-arrays and vmap, two batch sizes) and for one vehicle alone: bitwise
@@ -387,7 +405,7 @@ def test_sampled_mismatch_depends_on_the_index_only():
 
     spec = PlantSpec(mass_scale=1.1, mass_spread=0.2, inertia_spread=0.2, seed=5)
     idx = jnp.arange(2000)
-    pl = jax.vmap(spec.build, in_axes=(None, 0))(P, idx)
+    pl = jax.jit(jax.vmap(spec.build, in_axes=(None, 0)))(P, idx)
     sm = np.asarray(pl.actual.m) / float(P.m)
     sJ = np.asarray(pl.actual.J)[:, 0, 0] / float(P.J[0, 0])
     assert np.all((sm >= 1.1 * 0.8) & (sm <= 1.1 * 1.2)) and np.all((sJ >= 0.8) & (sJ <= 1.2))
