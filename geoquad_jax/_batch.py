@@ -131,7 +131,8 @@ def simulate_batch(
       maneuver: a Maneuver, a Segment or a command (shared by the batch).
       params, gains: shared (single-vehicle shapes), or per vehicle with the batch last
         when ``params_batched`` / ``gains_batched`` is True (e.g. m ``(B,)``, J ``(3, 3, B)``,
-        kx ``(B,)`` or ``(3, B)``).
+        kx ``(B,)`` or ``(3, B)``).  ``params`` may be a :class:`~geoquad_jax.Plant` (one for the
+        batch, or one per vehicle with ``params_batched``: every leaf with the batch last).
       dt, t_final, integrator, save_every, motor_limit: as for ``simulate``.
       outputs: ``"final"`` -> :class:`BatchFinal` (state, control and flags at ``t_final``;
         memory independent of the horizon) or ``"trajectory"`` -> ``Trajectory`` whose leaves

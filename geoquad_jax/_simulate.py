@@ -184,7 +184,9 @@ def simulate(
     Args:
       s0: initial State (one vehicle; batches go through :func:`~geoquad_jax.simulate_batch`).
       maneuver: a :class:`Maneuver`, a :class:`Segment` or a single command (default controller).
-      params, gains: :class:`QuadParams`, :class:`Gains` (cast to the dtype of ``s0.x``).
+      params, gains: :class:`QuadParams`, :class:`Gains` (cast to the dtype of ``s0.x``);
+        ``params`` may be a :class:`~geoquad_jax.Plant`: the vehicle flown apart from the
+        controller's model (mismatch, rotor lag, mixer, disturbances, noise; docs/plant.md).
       dt: step size (> 0);  t_final: horizon, a whole number of steps.
       integrator: a key of ``INTEGRATORS`` (``"rk4"``, ``"rkmk4"``, ``"euler"``).
       save_every: keep every ``save_every``-th sample (must divide the number of steps).
