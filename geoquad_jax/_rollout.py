@@ -73,6 +73,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ._plant import initial_rotors
 from ._so3 import orthogonality_error
 from ._soa import DEFAULT_DUP_COST, DEFAULT_MIN_FANOUT
 from ._step import make_step
@@ -162,9 +163,10 @@ class SoAFallbackWarning(UserWarning):
 
 
 def finite_state(s: State):
-    """All of x, v, R, Omega finite (a scalar bool)."""
+    """All of x, v, R, Omega (and the rotor thrusts, where the state has them) finite (a scalar bool)."""
     ok = jnp.all(jnp.isfinite(s.x)) & jnp.all(jnp.isfinite(s.v))
-    return ok & jnp.all(jnp.isfinite(s.R)) & jnp.all(jnp.isfinite(s.omega))
+    ok = ok & jnp.all(jnp.isfinite(s.R)) & jnp.all(jnp.isfinite(s.omega))
+    return ok if s.rotor is None else ok & jnp.all(jnp.isfinite(s.rotor))
 
 
 def batched(
@@ -293,6 +295,7 @@ def rollout(
             recs.append(vrecord(n0 + j * se, st, out, idx, mode, ok, params, gains))
         return (s, fl, ss, frozen), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *recs)
 
+    s0 = initial_rotors(s0, params, motor_limit)  # a Plant with rotor dynamics: rotors at hover
     fl0 = vflags0(s0, params, gains).astype(jnp.int32)
     carry = (s0, fl0, vinit(s0), (fl0 & FLAG_NONFINITE) != 0)
     if K % se == 0:  # m saved samples per block

@@ -17,6 +17,7 @@ import numpy as np
 from ._commands import cast_tree
 from ._maneuver import Maneuver, as_maneuver
 from ._parallel import top_level_jit
+from ._plant import cast_params
 from ._rollout import check_block, rollout, trajectory_summary
 from ._step import closed_loop, make_step
 from ._types import ControlOutput, Gains, QuadParams, State, _pytree
@@ -189,7 +190,9 @@ def simulate(
     Args:
       s0: initial State (one vehicle; batches go through :func:`~geoquad_jax.simulate_batch`).
       maneuver: a :class:`Maneuver`, a :class:`Segment` or a single command (default controller).
-      params, gains: :class:`QuadParams`, :class:`Gains` (cast to the dtype of ``s0.x``).
+      params, gains: :class:`QuadParams`, :class:`Gains` (cast to the dtype of ``s0.x``);
+        ``params`` may be a :class:`~geoquad_jax.Plant`: the vehicle flown apart from the
+        controller's model (mismatch, rotor lag, mixer, disturbances, noise; docs/plant.md).
       dt: step size (> 0);  t_final: horizon, a whole number of steps.
       integrator: a key of ``INTEGRATORS`` (``"rk4"``, ``"rkmk4"``, ``"euler"``).
       save_every: keep every ``save_every``-th sample (must divide the number of steps).
@@ -209,7 +212,7 @@ def simulate(
     # ... then cast (outside the jit: Python floats and other dtypes would retrace) and check the
     # values again as the rollout will see them (1e-60 is 0 in float32)
     dtype = jnp.result_type(s0.x)
-    s0, params, gains = cast_tree(s0, dtype), cast_tree(params, dtype), cast_tree(gains, dtype)
+    s0, params, gains = cast_tree(s0, dtype), cast_params(params, dtype), cast_tree(gains, dtype)
     validate_state(s0, "s0")  # (float64 1e300 is inf in float32)
     validate_params(params)
     validate_gains(gains)

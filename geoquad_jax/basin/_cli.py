@@ -70,8 +70,9 @@ def _split_address(s):
 def add_study_options(p, what: str = "study"):
     """The options of a basin study that ``geoquad basin`` and ``geoquad sweep`` share (mode,
     samples, horizon, sampling, tolerance level psi1, integrator, host devices, figures, the
-    vehicle / gains / rotor-limit group); :func:`study_config` reads them."""
-    from .._cli_options import add_vehicle_options
+    vehicle / gains / rotor-limit group, the plant group, the convergence tolerances);
+    :func:`study_config` reads them."""
+    from .._cli_options import add_plant_options, add_vehicle_options
     from .._integrators import INTEGRATORS
     from ..cli import add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
 
@@ -105,11 +106,21 @@ def add_study_options(p, what: str = "study"):
     p.add_argument("--no-plots", action="store_true")
     add_format(p)
     add_vehicle_options(p)
+    add_plant_options(p)
+    tg = p.add_argument_group(
+        "convergence tolerances (widen them with a disturbance, mismatch or noise: docs/basins.md)"
+    )
+    for name, default, unit in (("psi", 1e-4, ""), ("omega", 1e-2, " rad/s"), ("x", 1e-2, " m"), ("v", 1e-2, " m/s")):
+        what = {"psi": "Psi", "omega": "||e_Omega||", "x": "||e_x||", "v": "||e_v||"}[name]
+        tg.add_argument(
+            f"--{name}-tol", type=positive_float, default=default, help=f"{what} tolerance{unit} (default {default:g})"
+        )
     p.add_argument("--no-progress", action="store_true")
 
 
-def study_config(args, params, gains, motor_limit, n_samples=None):
-    """The BasinConfig of :func:`add_study_options`' options (``n_samples``: default --samples)."""
+def study_config(args, params, gains, motor_limit, n_samples=None, plant=None):
+    """The BasinConfig of :func:`add_study_options`' options (``n_samples``: default --samples;
+    ``plant``: the plant options' PlantSpec, :func:`geoquad_jax._cli_options.plant_from_args`)."""
     from . import BasinConfig
 
     return BasinConfig(
@@ -126,9 +137,14 @@ def study_config(args, params, gains, motor_limit, n_samples=None):
         v_radius=args.v_radius,
         motor_limit=motor_limit,
         psi1=args.psi1,
+        psi_tol=args.psi_tol,
+        omega_tol=args.omega_tol,
+        x_tol=args.x_tol,
+        v_tol=args.v_tol,
         params=params,
         gains=gains,
         dtype="float64" if args.x64 else "float32",
+        plant=plant,
     )
 
 
@@ -349,9 +365,10 @@ def run(args) -> int:
     pc = args.num_processes if args.coordinator else 1
     pi = args.process_id if args.coordinator else 0
     _check_manifests(args.out, pi, pc, args.overwrite)
-    from .._cli_options import vehicle_from_args, vehicle_lines
+    from .._cli_options import plant_from_args, vehicle_from_args, vehicle_lines
 
     params, gains, motor_limit, vrec = vehicle_from_args(args)
+    plant = plant_from_args(args)
 
     _set_host_devices(n_host, explicit=bool(args.host_devices))
     import jax
@@ -360,7 +377,7 @@ def run(args) -> int:
         _connect_distributed(args)
     from . import plot_study, run_study
 
-    cfg = study_config(args, params, gains, motor_limit)
+    cfg = study_config(args, params, gains, motor_limit, plant=plant)
     print(
         f"geoquad basin: {cfg.mode} mode, {cfg.n_samples} samples, {cfg.n_steps} steps of {cfg.dt:g} s, "
         f"{cfg.dtype}, {jax.local_device_count()} local device(s), process "
@@ -369,6 +386,8 @@ def run(args) -> int:
     )
     for line in vehicle_lines(vrec):
         print(f"  {line}", file=sys.stderr)
+    if cfg.plant is not None:
+        print(f"  plant: {cfg.plant.describe()}", file=sys.stderr)
     res = run_study(
         cfg,
         args.out,

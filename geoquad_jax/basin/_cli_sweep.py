@@ -83,7 +83,7 @@ def _parse_marks(specs) -> dict:
 
 
 def run(args) -> int:
-    from .._cli_options import vehicle_from_args, vehicle_lines
+    from .._cli_options import plant_from_args, vehicle_from_args, vehicle_lines
     from ..cli import CLIError, check_steps, command_line, prepare_out
     from ._cli import _check_host_devices, _check_manifests, _set_host_devices, study_config
     from ._sweep import parse_grid
@@ -103,6 +103,10 @@ def run(args) -> int:
     prepare_out(args.out)
     _check_manifests(args.out, 0, 1, args.overwrite)
     params, gains, motor_limit, vrec = vehicle_from_args(args)
+    if plant_from_args(args) is not None:
+        raise CLIError(
+            "the plant options (--rotor-tau, --mixer, mismatch, disturbances, noise) are not supported by sweep yet"
+        )
     base = study_config(args, params, gains, motor_limit)
     from ._sweep import SweepConfig, default_marks
 

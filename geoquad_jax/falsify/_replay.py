@@ -135,6 +135,8 @@ def state_snippet(s: dict, cfg: FalsifyConfig) -> str:
     except ValueError:
         command, note = "command=COMMAND, ", "  # COMMAND: the command the search ran (not rebuildable here)"
     tol = "".join(f", {n}={v!r}" for n, v in sorted(cfg.tolerances.items()))
+    if "plant" in b:  # the plant the search flew (a PlantSpec's dict)
+        tol += f", plant={b['plant']!r}"
     return (
         f"import numpy as np, geoquad_jax as gq; from geoquad_jax import falsify; "
         f"s0 = gq.State(x=np.{dt}({_fmt(s['x'])}), v=np.{dt}({_fmt(s['v'])}), "
@@ -159,6 +161,7 @@ def replay(
     psi1: float = 0.9,
     dtype: str = "float32",
     command_fingerprint: str | None = None,
+    plant=None,
     **tolerances,
 ) -> dict:
     """Re-run one start through the basin study's summary and classifier: class, Psi(0),
@@ -181,6 +184,7 @@ def replay(
         psi1=psi1,
         dtype=dtype,
         tolerances=tolerances,
+        plant=plant,
     )
     bc = cfg.basin
     described = bc.to_dict()
@@ -192,6 +196,7 @@ def replay(
             f"{_study._labels(described['command'])}); pass the searched command as command="
         )
     p, k = _study.cast_params(bc)
+    p = _study.sample_plant(bc, p, 0)  # the falsifier's plant realization
     validate_state(s0, "s0")  # as simulate: shapes, dtypes, values as given ...
     s0 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, bc.jnp_dtype), s0)
     validate_state(s0, "s0")  # ... and as the rollout sees them
