@@ -110,7 +110,9 @@ def test_nonfinite_freeze_policy():
         finalize=lambda ss, fin, recs: (ss, recs),
         record=lambda info: (info.finite, jnp.all(jnp.isfinite(info.state.omega)), info.out.flags),
     )
-    mx, (fin, okstate, flags) = jax.jit(lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n, check_every=1))(s0)
+    mx, (fin, okstate, flags) = jax.jit(
+        lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n, check_every=1)
+    )(s0)
     assert np.isfinite(float(mx)) and np.all(np.asarray(okstate))
     fin = np.asarray(fin)
     assert fin[: k - 1].all() and not fin[k - 1 :].any()
