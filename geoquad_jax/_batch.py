@@ -119,7 +119,7 @@ def simulate_batch(
     layout: str = "soa",
     min_fanout: int = DEFAULT_MIN_FANOUT,
     dup_cost: int = DEFAULT_DUP_COST,
-    check_every: int | None = None,
+    check_every: int | str | None = None,
 ):
     """Simulate a batch of vehicles at once: ``simulate`` with the batch as the LAST axis.
 

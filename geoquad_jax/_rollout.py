@@ -17,9 +17,10 @@ of them has a loop of its own.
 
 Checks per block
 ----------------
-The steps are taken in **blocks of K steps** (``check_every``; default
-:func:`check_block`: the largest divisor of ``n_steps`` up to :data:`MAX_CHECK_EVERY`
-compatible with ``save_every``).  Inside a block the step runs without checks; at each
+The steps are taken in **blocks of K steps** (``check_every``; default 1, the per-step
+policy; ``"auto"``: :func:`check_block`'s largest divisor of ``n_steps`` up to
+:data:`MAX_CHECK_EVERY` compatible with ``save_every``; K > 1 is opt-in because a sample's
+last bits can then depend on the batch width, see :func:`check_block`).  Inside a block the step runs without checks; at each
 block boundary, once:
 
 * the state at the block end is tested for finiteness (x, v, R, Omega) and for drift of R
@@ -214,16 +215,23 @@ def _finite_tree(tree):
 MAX_CHECK_EVERY = 16
 
 
-def check_block(n_steps: int, save_every: int = 1, check_every: int | None = None) -> int:
-    """The block length K of a rollout: ``check_every`` if given (validated), else the
-    largest K <= :data:`MAX_CHECK_EVERY` that divides ``n_steps`` and is a multiple or a
-    divisor of ``save_every`` (pass ``save_every=1`` for a summary without records).
-    ``check_every=1`` checks at every step (the exact per-step freeze policy)."""
+def check_block(n_steps: int, save_every: int = 1, check_every: int | str | None = None) -> int:
+    """The block length K of a rollout: ``check_every`` if given (validated); ``None`` (the
+    default): 1, the checks and the freeze at every step; ``"auto"``: the largest K <=
+    :data:`MAX_CHECK_EVERY` that divides ``n_steps`` and is a multiple or a divisor of
+    ``save_every`` (pass ``save_every=1`` for a summary without records).
+
+    Blocks (K > 1) are opt-in: with them XLA:CPU compiles the inner scan so that a sample's
+    last bits can depend on the batch (chunk) width (measured: float32, up to 4.4e-7
+    relative between chunks of 64 and 4096), which would break the guarantee that a sample's
+    results do not depend on the chunk size or device count; at K = 1 they do not."""
 
     def fits(k):
         return n_steps % k == 0 and (k % save_every == 0 or save_every % k == 0)
 
     if check_every is None:
+        return 1
+    if check_every == "auto":
         return max(k for k in range(1, min(MAX_CHECK_EVERY, n_steps) + 1) if fits(k))
     if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 1 or not fits(check_every):
         raise ValueError(
@@ -247,7 +255,7 @@ def rollout(
     save_every: int = 1,
     remat: bool = False,
     batch: Batch | None = None,
-    check_every: int | None = None,
+    check_every: int | str | None = None,
 ):
     """Scan ``make_step(maneuver, dt, integrator, motor_limit)`` over ``n_steps`` steps from
     ``s0`` and return ``summary.finalize(...)`` (see the module docstring).

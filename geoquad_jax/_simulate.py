@@ -183,7 +183,7 @@ def simulate(
     integrator: str = "rk4",
     save_every: int = 1,
     motor_limit: float | None = None,
-    check_every: int | None = None,
+    check_every: int | str | None = None,
 ) -> Trajectory:
     """Simulate the closed loop of one vehicle from ``s0`` under ``maneuver``.
 
@@ -198,8 +198,9 @@ def simulate(
       save_every: keep every ``save_every``-th sample (must divide the number of steps).
       motor_limit: if given, each rotor thrust of eq. (1) is clipped to ``[0, motor_limit]``.
       check_every: the finiteness / SO(3)-drift checks and the freeze run once per block of
-        this many steps (default: :func:`geoquad_jax._rollout.check_block`; 1: at every step,
-        a non-finite sample then held at its last finite state; see docs/equations.md).
+        this many steps (default 1: at every step, a non-finite sample then held at its last
+        finite state; ``"auto"``: :func:`geoquad_jax._rollout.check_block`'s choice; blocks
+        can change a sample's last bits with the batch width: docs/equations.md).
 
     Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` samples.  A trajectory
     larger than half the physical memory (``$GEOQUAD_MAX_OUTPUT_BYTES`` to change) is refused

@@ -38,11 +38,13 @@ def _leaves(t):
 
 def test_check_block_choice_and_validation():
     assert MAX_CHECK_EVERY == 16
-    assert check_block(1000) == 10 and check_block(4096) == 16 and check_block(500) == 10
-    assert check_block(997) == 1  # a prime horizon: checks at every step
-    assert check_block(1000, save_every=8) == 8  # a multiple of save_every ...
-    assert check_block(1000, save_every=100) == 10  # ... or a divisor of it
-    assert check_block(40, save_every=20) == 10
+    assert check_block(1000) == 1 and check_block(1000, save_every=8) == 1  # the default: every step
+    auto = lambda n, se=1: check_block(n, save_every=se, check_every="auto")  # noqa: E731
+    assert auto(1000) == 10 and auto(4096) == 16 and auto(500) == 10
+    assert auto(997) == 1  # a prime horizon: checks at every step
+    assert auto(1000, 8) == 8  # a multiple of save_every ...
+    assert auto(1000, 100) == 10  # ... or a divisor of it
+    assert auto(40, 20) == 10
     assert check_block(12, check_every=12) == 12
     for bad in (0, 7, 2.0, True, 5):
         with pytest.raises(ValueError, match="check_every"):
@@ -211,9 +213,9 @@ def test_simulate_batch_blocks_equal_per_step_checks():
     s0 = gq.State(x=jnp.asarray(rng.normal(size=(3, B))), v=jnp.zeros((3, B)), R=R, omega=jnp.asarray(omega))
     p, k = gq.QuadParams.paper(), gq.Gains.paper(gq.QuadParams.paper())
     kw = dict(dt=0.01, t_final=0.8, outputs="trajectory", save_every=5)
-    assert check_block(80, 5) == 10
+    assert check_block(80, 5, "auto") == 10
     t1 = gq.simulate_batch(s0, HOVER, p, k, check_every=1, **kw)
-    tK = gq.simulate_batch(s0, HOVER, p, k, **kw)
+    tK = gq.simulate_batch(s0, HOVER, p, k, check_every="auto", **kw)
     bad = (np.asarray(t1.flags[-1]) & gq.FLAG_NONFINITE) != 0
     assert bad[::8].all() and not bad[1::8].any()
     assert np.array_equal(bad, (np.asarray(tK.flags[-1]) & gq.FLAG_NONFINITE) != 0)
@@ -268,7 +270,7 @@ def test_basin_study_blocks_equal_per_step_checks():
     p, k = _study.cast_params(cfg)
     summ = _study.basin_summary(cfg)
     kw = dict(dt=cfg.dt, n_steps=cfg.n_steps, batch=gq.Batch())
-    assert check_block(cfg.n_steps) == 16
+    assert check_block(cfg.n_steps, check_every="auto") == 16
 
     def run(ce):
         f = jax.jit(
@@ -276,7 +278,7 @@ def test_basin_study_blocks_equal_per_step_checks():
         )
         return f(s0)
 
-    (a1, e1), (aK, eK) = run(1), run(None)
+    (a1, e1), (aK, eK) = run(1), run("auto")
     c1, cK = _study.classify(a1, cfg.n_steps), _study.classify(aK, cfg.n_steps)
     np.testing.assert_array_equal(c1, cK)
     assert _study.DIVERGED in set(c1.tolist()) and len(set(c1.tolist())) >= 2
