@@ -633,6 +633,7 @@ def test_summary_on_hand_made_results():
     assert lo == pytest.approx(0.4038, abs=1e-3) and hi == pytest.approx(0.5962, abs=1e-3)
 
 
+@pytest.mark.slow
 def test_struct_of_arrays_study_equals_vmap_of_single_sample(small_cfg):
     """The study runs the single-sample rollout batched struct-of-arrays (make_chunk_fn);
     in float64 it must equal jax.vmap of the readable single-sample function to 1e-10."""

@@ -156,7 +156,7 @@ def options_ref():
     return dict(s0=s0, p=p, k=k, ref=ref, B=B)
 
 
-@pytest.mark.parametrize("layout", ["soa", "vmap"])
+@pytest.mark.parametrize("layout", ["soa", pytest.param("vmap", marks=pytest.mark.slow)])
 def test_options_and_layouts_equal_vmap_simulate(options_ref, layout):
     O = options_ref
     tr = simulate_batch(
@@ -182,6 +182,7 @@ def test_options_and_layouts_equal_vmap_simulate(options_ref, layout):
     np.testing.assert_allclose(np.einsum("nbji,nbjk->nbik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-13)
 
 
+@pytest.mark.slow
 def test_float32(options_ref):
     """float32 in, float32 out; the same options and per-vehicle params and gains agree with the
     float64 reference to float32 accuracy (24 steps: a few hundred roundings of 6e-8)."""

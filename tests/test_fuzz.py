@@ -1243,6 +1243,7 @@ def _layouts_case(test, watch, case, man, dt, tf):
 _watch_layouts = _CompileWatch("layouts")
 
 
+@pytest.mark.slow
 @_cfg("layouts")
 @given(case=_layout_batch())
 def test_soa_and_vmap_layouts_agree(case):

@@ -230,6 +230,7 @@ def test_single_vehicle_equals_batch_soa_and_vmap():
         gq.Batch(min_fanout=-1)
 
 
+@pytest.mark.slow
 def test_new_values_do_not_recompile(hover_traj):
     """simulate and simulate_batch: new states, gains and params reuse the executables;
     a new horizon (a static argument) compiles (so the counter does see compiles)."""

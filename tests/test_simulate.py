@@ -256,6 +256,7 @@ def test_grad_wrt_state_and_params_finite_from_near_pi():
     assert float(jnp.abs(gm)) > 0
 
 
+@pytest.mark.slow
 def test_simulate_inside_a_user_jit_matches_top_level():
     # compiler options apply only at top level; nested (constant or traced arguments) must work too
     top = gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
@@ -288,6 +289,7 @@ def test_no_recompilation_when_states_gains_params_change():
     assert float(tr.state.x[0, 0]) == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_vmap_over_states_gains_params_with_flags():
     """One vmapped call over states, gains and params together; the last sample has a bad
     mass and a non-rotation R, which inside a batch are flagged, not raised."""

@@ -119,6 +119,7 @@ def test_tuner_lowers_loss(task):
     assert np.all(np.isfinite(res.theta))
 
 
+@pytest.mark.slow
 def test_certified_mode_never_returns_negative_margin():
     groups = [S.hover_group(fixed_angles=[30.0], t_final=0.05)]
     th0 = L.gains_to_theta(gq.Gains.paper(), dtype=jnp.float64)
