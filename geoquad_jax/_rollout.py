@@ -303,6 +303,7 @@ def rollout(
             recs.append(vrecord(n0 + j * se, st, out, idx, mode, ok, params, gains))
         return (s, fl, ss, frozen), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *recs)
 
+    params, gains = _as_values((params, gains))  # never folded into the loop (see _as_values)
     s0 = initial_rotors(s0, params, motor_limit)  # a Plant with rotor dynamics: rotors at hover
     fl0 = vflags0(s0, params, gains).astype(jnp.int32)
     carry = (s0, fl0, vinit(s0), (fl0 & FLAG_NONFINITE) != 0)
@@ -319,6 +320,22 @@ def rollout(
         carry, recs = lax.scan(group, carry, jnp.arange(n_steps // se, dtype=jnp.int32) * se)
     sN, flN, ssN, _ = carry
     return vfinish(ssN, vfinal(sN, flN, maneuver, params, gains), recs)
+
+
+def _as_values(tree):
+    """``tree`` with every array leaf passed through ``lax.optimization_barrier``: the params and
+    gains enter the time loop as values even when they are constants of the traced program (a
+    ``jax.jit`` closing over them).  Folded into the loop as constants, they made XLA's CPU
+    code for the struct-of-arrays layout about a thousand times slower (jax 0.10.2; the test
+    ``test_closed_over_params_run_as_fast_as_arguments``); as values the program is the one
+    ``simulate_batch`` compiles.  Python scalars are left as they are."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    at = [i for i, a in enumerate(leaves) if isinstance(a, jax.Array) or hasattr(a, "__array__")]
+    if at:
+        vals = lax.optimization_barrier([jnp.asarray(leaves[i]) for i in at])
+        for i, v in zip(at, vals):
+            leaves[i] = v
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _single_pieces(summary: Summary, dt, n_steps, integrator, motor_limit):

@@ -41,11 +41,12 @@ EQ15 = dict(ATT, command=gq.Segment(0.0, gq.AttitudeCommand(Rd=np.eye(3), x3d=0.
 
 # ------------------------------------------------------------------------------------------
 # the shadow summary: the study's summary plus the rule at every sample
-def shadow_summary(cfg, rule):
+def shadow_summary(cfg, rule, consts):
     """A rollout Summary carrying the basin summary, the first step the rule decided and the
     summary then (``snap``), the bounds then, the largest error/bound ratios after it, the largest
     one-step increase of V1 after it (relative to V1 then), and the first step all tracked errors
-    were inside their tolerances (``n_in``)."""
+    were inside their tolerances (``n_in``).  ``consts``: the rule's constants of the study's
+    (unbatched) params and gains, computed once outside the time loop."""
     base = _study.basin_summary(cfg)
     (psi_tol, om_tol, x_tol, v_tol), _ = _study._tol(cfg)
     tx, tv = cfg.tracks
@@ -60,7 +61,7 @@ def shadow_summary(cfg, rule):
 
     def update(ss, info):
         summ = base.update(ss["summ"], info)
-        c = rule.constants(info.params, info.gains)
+        c = consts
         b = rule.bounds(info.state, info.out, info.params, info.gains, c)
         dec = rule.converged(info.state, info.out, summ, info.params, info.gains, c)
         e = _study._errors(info.out, info.state, info.finite)
@@ -102,21 +103,23 @@ def run_shadow(cfg, s0=None, indices=None, margin=MARGIN, layout="soa"):
         ic = sample_initial_conditions(cfg, indices)
         s0 = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), ic.state)
     p, k = _study.cast_params(cfg)
-    fn = jax.jit(
-        lambda s: rollout(
+
+    def run(s, p, k):
+        consts = rule.constants(p, k)  # once, outside the time loop (the eigen-decomposition of J)
+        return rollout(
             cfg.command,
             s,
             p,
             k,
-            shadow_summary(cfg, rule),
+            shadow_summary(cfg, rule, consts),
             dt=cfg.dt,
             n_steps=cfg.n_steps,
             integrator=cfg.integrator,
             motor_limit=cfg.motor_limit,
             batch=Batch(layout=layout),
         )
-    )
-    return jax.tree_util.tree_map(np.asarray, fn(s0))
+
+    return jax.tree_util.tree_map(np.asarray, jax.jit(run)(s0, p, k))
 
 
 def check_shadow(cfg, res, float64=False):

@@ -253,3 +253,32 @@ def test_new_values_do_not_recompile(hover_traj):
     np.testing.assert_allclose(fb1.state.x[:, 2], one.state.x[-1], rtol=0, atol=1e-10)
     gq.simulate(s1, HOVER, p1, k1, dt=DT, t_final=(N + 1) * DT)
     assert compile_count() > n0
+
+
+def test_closed_over_params_run_as_fast_as_arguments():
+    """A jit that closes over the params and gains (constants of the traced program) compiles the
+    struct-of-arrays rollout to the program it compiles when they are arguments: the rollout
+    passes them through an optimization barrier, so XLA never folds them into the loop (folded,
+    the CPU code ran about a thousand times slower, and its compiled FLOP count was 26 % larger:
+    XLA's cost analysis is the proxy asserted here; wall times live in benchmarks/)."""
+    from geoquad_jax._rollout import Batch
+
+    B, n = 8, 20
+    rng = np.random.default_rng(3)
+    R = np.stack([np.asarray(so3.exp(jnp.asarray(w))) for w in rng.normal(size=(B, 3))], axis=-1)
+    s0 = gq.State(x=jnp.zeros((3, B)), v=jnp.zeros((3, B)), R=jnp.asarray(R), omega=jnp.zeros((3, B)))
+    summ = gq.Summary(
+        init=lambda s: jnp.zeros((), s.x.dtype), update=lambda a, i: a + jnp.sum(i.out.ex**2), finalize=lambda a, f, r: a
+    )
+
+    def go(s, p, k):
+        return gq.rollout(HOVER, s, p, k, summ, dt=DT, n_steps=n, integrator="euler", batch=Batch(layout="soa"))
+
+    def flops(compiled):
+        c = compiled.cost_analysis()
+        return (c[0] if isinstance(c, list) else c)["flops"]
+
+    args = jax.jit(go).lower(s0, P, K).compile()
+    const = jax.jit(lambda s: go(s, P, K)).lower(s0).compile()
+    assert flops(const) == flops(args)
+    np.testing.assert_array_equal(np.asarray(const(s0)), np.asarray(args(s0, P, K)))
