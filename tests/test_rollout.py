@@ -268,7 +268,9 @@ def test_closed_over_params_run_as_fast_as_arguments():
     R = np.stack([np.asarray(so3.exp(jnp.asarray(w))) for w in rng.normal(size=(B, 3))], axis=-1)
     s0 = gq.State(x=jnp.zeros((3, B)), v=jnp.zeros((3, B)), R=jnp.asarray(R), omega=jnp.zeros((3, B)))
     summ = gq.Summary(
-        init=lambda s: jnp.zeros((), s.x.dtype), update=lambda a, i: a + jnp.sum(i.out.ex**2), finalize=lambda a, f, r: a
+        init=lambda s: jnp.zeros((), s.x.dtype),
+        update=lambda a, i: a + jnp.sum(i.out.ex**2),
+        finalize=lambda a, f, r: a,
     )
 
     def go(s, p, k):
