@@ -414,6 +414,7 @@ def test_resume_after_interruption_gives_identical_files(reference, small_cfg, t
         basin.run_study(small_cfg, out, chunk_size=48, progress=False, resume=True)
 
 
+@pytest.mark.slow
 def test_chunk_size_does_not_change_results(reference, small_cfg):
     _, ref = reference
     # other chunk boundaries: sample i sits in another lane of another micro-batch
@@ -436,6 +437,7 @@ def test_process_partition(reference, small_cfg, tmp_path):
         np.testing.assert_array_equal(got.data[k], v, err_msg=k)
 
 
+@pytest.mark.slow
 def test_two_host_devices_identical(reference, tmp_path):
     """2 host devices (shard_map over the batch) in a subprocess write byte-identical files."""
     ref_out, _ = reference

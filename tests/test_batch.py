@@ -156,7 +156,8 @@ def options_ref():
     return dict(s0=s0, p=p, k=k, ref=ref, B=B)
 
 
-@pytest.mark.parametrize("layout", ["soa", pytest.param("vmap", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("layout", ["soa", "vmap"])
 def test_options_and_layouts_equal_vmap_simulate(options_ref, layout):
     O = options_ref
     tr = simulate_batch(

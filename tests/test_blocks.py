@@ -106,6 +106,7 @@ def _per_step_failure():
     return j, K
 
 
+@pytest.mark.slow
 def test_nan_in_the_middle_of_a_block():
     j, K = _per_step_failure()
     b0 = j // K * K  # the last block boundary before the failing step

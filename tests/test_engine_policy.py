@@ -34,6 +34,7 @@ def _cumsum_summary():
     )
 
 
+@pytest.mark.slow
 def test_soa_fallback_warns_and_matches_vmap():
     S = _batch()
     kw = dict(dt=1e-2, n_steps=5, integrator="euler")  # the fallback does not depend on the integrator
@@ -63,6 +64,7 @@ def test_fast_path_taken_for_library_steps(name):
     assert ok, why
 
 
+@pytest.mark.slow
 def test_no_recompile_for_new_values_and_no_stale_program():
     S = _batch(1)
     hover = gq.maneuvers.hover()

@@ -52,6 +52,7 @@ def test_projection_keeps_points_in_every_certified_region():
     assert box.inside_box_host(zp).all()
 
 
+@pytest.mark.slow
 def test_every_iterate_inside_and_falsifier_beats_random_search():
     cfg = _cfg()
     res = F.falsify(cfg, keep_iterates=True)

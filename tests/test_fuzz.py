@@ -961,6 +961,7 @@ def _run_traced(fn, samples, dtype):
 _watch_mixed = _CompileWatch("traced_mixed")
 
 
+@pytest.mark.slow
 @_cfg("traced_mixed")
 @given(batch=_batch_of(KINDS_MIXED))
 def test_traced_mixed_batch_flags_finite_and_independent(batch):
@@ -1076,6 +1077,7 @@ def test_traced_valid_sample_equals_simulate_alone(batch, pick):
 _watch_f32 = _CompileWatch("traced_float32")
 
 
+@pytest.mark.slow
 @_cfg("traced_float32")
 @given(batch=_batch_of(KINDS_MIXED, dtype=np.float32))
 def test_traced_float32_flags_and_finite_or_flagged(batch):

@@ -71,6 +71,7 @@ def test_setup_commands_at_the_top():
     assert "pip install '.[test]' && pytest" in head
 
 
+@pytest.mark.slow
 def test_readme_blocks_run(namespace):
     ns = namespace
     n = int(round(T_SHORT / DT)) + 1  # samples of a trajectory, t = 0 included

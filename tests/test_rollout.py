@@ -181,6 +181,7 @@ def _circle(t, prm):
     return r * jnp.stack([jnp.cos(2.0 * t) - 1.0, jnp.sin(2.0 * t), 0.0 * t])
 
 
+@pytest.mark.slow
 def test_single_vehicle_equals_batch_soa_and_vmap():
     """The single-vehicle rollout vs Batch(layout="soa" | "vmap") with batched states, command
     params (Batch.maneuver), params and gains: float64, 1e-10."""

@@ -107,6 +107,7 @@ def test_theta_gain_maps():
         L.gains_to_theta(k)
 
 
+@pytest.mark.slow
 def test_tuner_lowers_loss(task):
     # 8 Adam iterations on the short circle from DiffTune's starting gains (kx = 16, kv = 5.6):
     # the training loss drops by at least 25 %
