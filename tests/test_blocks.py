@@ -138,6 +138,7 @@ def test_nan_in_the_middle_of_a_block():
     np.testing.assert_array_equal(f[b0 + 1 : b0 + K], np.broadcast_to(f[b0], (K - 1,)))
 
 
+@pytest.mark.slow
 def test_save_every_with_blocks():
     """Records every 4th sample of blocks of 8 are the every-4th samples of the full record,
     also for the vehicle that fails in the middle of a block."""
