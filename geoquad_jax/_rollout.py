@@ -330,7 +330,7 @@ def _as_values(tree):
     ``test_closed_over_params_run_as_fast_as_arguments``); as values the program is the one
     ``simulate_batch`` compiles.  Python scalars are left as they are."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    at = [i for i, a in enumerate(leaves) if isinstance(a, jax.Array) or hasattr(a, "__array__")]
+    at = [i for i, a in enumerate(leaves) if hasattr(a, "__array__")]  # jax and NumPy arrays, tracers
     if at:
         vals = lax.optimization_barrier([jnp.asarray(leaves[i]) for i in at])
         for i, v in zip(at, vals):

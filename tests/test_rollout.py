@@ -260,8 +260,9 @@ def test_closed_over_params_run_as_fast_as_arguments():
     """A jit that closes over the params and gains (constants of the traced program) compiles the
     struct-of-arrays rollout to the program it compiles when they are arguments: the rollout
     passes them through an optimization barrier, so XLA never folds them into the loop (folded,
-    the CPU code ran about a thousand times slower, and its compiled FLOP count was 26 % larger:
-    XLA's cost analysis is the proxy asserted here; wall times live in benchmarks/)."""
+    the CPU code ran about a thousand times slower, and its compiled FLOP count was larger: 5 % in
+    this case, 26 % with the basin summary; XLA's cost analysis is the proxy asserted here, wall
+    times live in benchmarks/NOTES.md section 10)."""
     from geoquad_jax._rollout import Batch
 
     B, n = 8, 20
