@@ -68,12 +68,20 @@ def _on_event(name, *_, **__):
         _COMPILES[0] += 1
 
 
+def _on_cache_hit(name, *_, **__):
+    # an executable loaded from a persistent compilation cache stands in for a compile
+    if name == "/jax/compilation_cache/cache_hits":
+        _COMPILES[0] += 1
+
+
 jax.monitoring.register_event_duration_secs_listener(_on_event)
+jax.monitoring.register_event_listener(_on_cache_hit)
 
 
 def compile_count() -> int:
     """How many XLA executables this process has compiled so far (any function; counted
-    through ``jax.monitoring``).  Tests use it to prove that new values do not recompile."""
+    through ``jax.monitoring``; one loaded from a persistent compilation cache counts too).
+    Tests use it to prove that new values do not recompile."""
     return _COMPILES[0]
 
 

@@ -270,9 +270,8 @@ def _prop1_probability(omega_max, kR, lam):
     return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(th)))
 
 
-@pytest.mark.parametrize(
-    "mode", [pytest.param(m, marks=[pytest.mark.slow] if m != "attitude" else []) for m in MODE_CASES]
-)
+@pytest.mark.slow  # a study per mode; Prop. 1's decay per sample is in test_simulate's default tier
+@pytest.mark.parametrize("mode", list(MODE_CASES))
 def test_certified_samples_converge(mode):
     """What holds for any seed and sample count:
 

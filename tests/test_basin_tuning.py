@@ -11,6 +11,7 @@ from geoquad_tuning import basin_task as BT
 from geoquad_tuning.loss import gains_to_theta
 
 
+@pytest.mark.slow  # reverse mode through a basin rollout: one ~40 s compile
 def test_surrogate_gradient_matches_float64_finite_difference():
     cfg = BT.BasinTaskConfig(motor_limit=15.0, t_final=0.2, dt=1e-2, n_train=4, tail=0.5, tau=2.0)
     s0, P = BT.basin_samples(cfg, "train", dtype=jnp.float64)

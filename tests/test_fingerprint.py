@@ -178,6 +178,7 @@ print(json.dumps(dict(fps=fps, intact=res.timing["chunks_intact"], computed=res.
 """
 
 
+@pytest.mark.slow  # a second Python process that imports JAX and compiles the study
 def test_fresh_process_rebuilds_the_same_command(mods, study, tmp_path):
     """A fresh interpreter (another hash seed, jax_enable_x64 off) rebuilds the commands from
     their modules: the same fingerprints, and the study folder resumes (nothing left to

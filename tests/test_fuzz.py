@@ -994,6 +994,7 @@ def test_traced_mixed_batch_flags_finite_and_independent(batch):
 _watch_nonfinite = _CompileWatch("traced_nonfinite_state")
 
 
+@pytest.mark.slow
 @_cfg("traced_nonfinite_state")
 @given(batch=_batch_of(("valid", "nonfinite", "nonfinite", "bad_R")))
 def test_traced_nonfinite_initial_state_is_flagged(batch):
@@ -1016,6 +1017,7 @@ def test_traced_nonfinite_initial_state_is_flagged(batch):
 _watch_reflect = _CompileWatch("traced_reflected_Rd")
 
 
+@pytest.mark.slow
 @_cfg("traced_reflected_Rd")
 @given(batch=_batch_of(("valid", "reflected_Rd")))
 def test_traced_reflected_Rd_is_flagged(batch):
@@ -1039,6 +1041,7 @@ def test_traced_reflected_Rd_is_flagged(batch):
 _watch_alone = _CompileWatch("traced_alone")
 
 
+@pytest.mark.slow
 @_cfg("traced_alone")
 @given(batch=_batch_of(KINDS_MIXED), pick=st.integers(0, 15))
 def test_traced_valid_sample_equals_simulate_alone(batch, pick):
@@ -1107,6 +1110,7 @@ _watch_extreme = {i: _CompileWatch(f"traced_extreme_{i}") for i in ("euler", "rk
         pytest.param("rkmk4", marks=pytest.mark.skipif(not LARGE, reason="large profile only (rkmk4 compiles ~15 s)")),
     ],
 )
+@pytest.mark.slow
 @_cfg("traced_extreme")
 @given(batch=_batch_of(("valid",), extreme=True))
 def test_traced_extreme_valid_inputs_finite_or_flagged(integrator, batch):
@@ -1130,6 +1134,7 @@ def test_traced_extreme_valid_inputs_finite_or_flagged(integrator, batch):
 _watch_motor = _CompileWatch("traced_motor_limit_bounds")
 
 
+@pytest.mark.slow
 @_cfg("traced_motor_limit_bounds")
 @given(batch=_batch_of(("valid",)))
 def test_traced_motor_limit_bounds_every_applied_thrust(batch):
@@ -1174,6 +1179,7 @@ def _saturation_sample(draw):
     return f"valid extreme {ext}", smp, None, _boundary_ok(smp)
 
 
+@pytest.mark.slow
 @_cfg("traced_saturation_nonfinite")
 @given(batch=st.lists(_saturation_sample(), min_size=16, max_size=16))
 def test_traced_saturated_wrench_nonfinite_is_flagged_nonfinite(batch):

@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import geoquad_jax as gq
 from geoquad_jax import so3
@@ -42,6 +43,7 @@ def _final(integrator, dt, T=1.0):
     return jax.tree_util.tree_map(np.asarray, s)
 
 
+@pytest.mark.slow  # two rkmk4 compiles; the orders of every integrator are in the default tier
 def test_traced_step_size_loop_equals_simulate():
     tr = gq.simulate(S0, CMD, P, K, dt=1 / 80, t_final=1.0, integrator="rkmk4", save_every=80)
     got = _final("rkmk4", 1 / 80)

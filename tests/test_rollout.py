@@ -78,45 +78,38 @@ def test_summary_protocol_equals_the_trajectory(hover_traj):
 
 def test_nonfinite_freeze_policy():
     """float32, Omega(0) = 100 rad/s and dt = 0.05 s: RK4 overflows within a few steps.  With checks
-    at every step (check_every=1): every saved sample stays finite, the state is frozen at the last
-    finite value, FLAG_NONFINITE is set from the sample after the failing step on, and a summary
-    never sees a non-finite state.  (Blocks of K > 1 steps: tests/test_blocks.py.)"""
+    at every step (check_every=1): every sample stays finite, the state is frozen at the last
+    finite value, FLAG_NONFINITE is set from the sample after the failing step on, info.finite
+    names the failing step, and a summary never sees a non-finite state.  One compiled rollout
+    (simulate is this loop with a recording summary; blocks of K > 1 steps: tests/test_blocks.py)."""
     p32 = gq.QuadParams.paper(jnp.float32)
     k32 = gq.Gains.paper(p32, dtype=jnp.float32)
     s0 = gq.State.hover(dtype=jnp.float32).replace(omega=jnp.asarray([100.0, -100.0, 50.0], jnp.float32))
     dt, n = 0.05, 40
-    tr = gq.simulate(s0, HOVER, p32, k32, dt=dt, t_final=n * dt, check_every=1)
-    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(tr))
-    bad = (np.asarray(tr.flags) & gq.FLAG_NONFINITE) != 0
+    summ = gq.Summary(
+        init=lambda s0: jnp.zeros((), jnp.float32),
+        update=lambda ss, info: jnp.maximum(ss, jnp.max(jnp.abs(info.state.omega))),
+        finalize=lambda ss, fin, recs: (ss, fin.state, fin.out.flags, recs),
+        record=lambda info: (info.finite, info.state, info.out.flags),
+    )
+    mx, s_end, flag_end, (fin, states, flags) = jax.jit(
+        lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n, check_every=1)
+    )(s0)
+    # samples 0..n: the recorded ones and the final one
+    states = jax.tree_util.tree_map(lambda a, e: np.concatenate([np.asarray(a), np.asarray(e)[None]]), states, s_end)
+    flags = np.concatenate([np.asarray(flags), np.asarray(flag_end)[None]])
+    assert np.isfinite(float(mx))  # the summary saw finite states only
+    assert all(np.all(np.isfinite(a)) for a in jax.tree_util.tree_leaves(states))
+    bad = (flags & gq.FLAG_NONFINITE) != 0
     assert bad.any() and bad[-1]
     k = int(np.argmax(bad))
     assert 1 <= k < n
     assert not bad[:k].any() and bad[k:].all()  # from the sample after the failing step on
-    for leaf in jax.tree_util.tree_leaves(tr.state):
-        a = np.asarray(leaf)
+    for a in jax.tree_util.tree_leaves(states):
         assert np.array_equal(a[k:], np.broadcast_to(a[k - 1], a[k:].shape))  # held, bit for bit
-    # the step from sample k - 1 is the one that fails; the step before it did not
-    step = gq.make_step(HOVER, dt)
-    sk = jax.tree_util.tree_map(lambda a: a[k - 1], tr.state)
-    nxt, _, _, _ = step(sk, jnp.asarray(k - 1, jnp.int32), p32, k32)
-    assert not all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(nxt))
-    prev = jax.tree_util.tree_map(lambda a: a[k - 2], tr.state) if k >= 2 else s0
-    nxt0, _, _, _ = step(prev, jnp.asarray(k - 2, jnp.int32), p32, k32)
-    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree_util.tree_leaves(nxt0))
-    # what a summary sees: finite states only; info.finite False from the failing step on
-    summ = gq.Summary(
-        init=lambda s0: jnp.zeros((), jnp.float32),
-        update=lambda ss, info: jnp.maximum(ss, jnp.max(jnp.abs(info.state.omega))),
-        finalize=lambda ss, fin, recs: (ss, recs),
-        record=lambda info: (info.finite, jnp.all(jnp.isfinite(info.state.omega)), info.out.flags),
-    )
-    mx, (fin, okstate, flags) = jax.jit(
-        lambda s: gq.rollout(HOVER, s, p32, k32, summ, dt=dt, n_steps=n, check_every=1)
-    )(s0)
-    assert np.isfinite(float(mx)) and np.all(np.asarray(okstate))
+    # the step from sample k - 1 is the one that failed; every step before it gave a finite state
     fin = np.asarray(fin)
     assert fin[: k - 1].all() and not fin[k - 1 :].any()
-    np.testing.assert_array_equal((np.asarray(flags) & gq.FLAG_NONFINITE) != 0, bad[:-1])
 
 
 def test_stop_freezes_the_sample(hover_traj):
@@ -256,6 +249,7 @@ def test_new_values_do_not_recompile(hover_traj):
     assert compile_count() > n0
 
 
+@pytest.mark.slow  # two compiles of one rollout, compared by XLA's cost analysis
 def test_closed_over_params_run_as_fast_as_arguments():
     """A jit that closes over the params and gains (constants of the traced program) compiles the
     struct-of-arrays rollout to the program it compiles when they are arguments: the rollout

@@ -205,6 +205,7 @@ def test_proposition1_exponential_decay_and_lyapunov():
     assert V[-1] < 1e-12 * V[0]
 
 
+@pytest.mark.slow  # a 6 s horizon; the slow tier's certified-sample studies cover position mode too
 def test_position_mode_recovers_from_178_degrees():
     R0 = so3.exp(jnp.asarray([0.0, 1.0, 1.0]) / np.sqrt(2) * np.deg2rad(178))
     s0 = gq.State(x=jnp.zeros(3), v=jnp.zeros(3), R=R0, omega=jnp.zeros(3))
@@ -380,6 +381,7 @@ def test_mixer_roundtrip_and_determinant():
     np.testing.assert_allclose(gq.thrusts_from_wrench(f2, M2, P), np.clip(np.asarray(fi), 0, 11.0), atol=1e-12)
 
 
+@pytest.mark.slow  # compiles the whole five-mode maneuver; the CLI's error paths run in the default tier
 def test_cli_maneuver_paper_writes_figure_and_json(tmp_path):
     """The README's first command, `geoquad maneuver paper`, on a short horizon (defaults otherwise)."""
     import json

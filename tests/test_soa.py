@@ -400,7 +400,11 @@ def case_runs():
     return get
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize(
+    "dtype",
+    [pytest.param(jnp.float32, marks=pytest.mark.slow), jnp.float64],  # f32: a second compile of every case
+    ids=["f32", "f64"],
+)
 @pytest.mark.parametrize("name", RULE_NAMES)
 def test_rule(case_runs, name, dtype):
     """soa_vmap == jax.vmap on random inputs (exact or a few ulp), and the rule really ran."""
@@ -800,12 +804,13 @@ def steps():
     return {name: gq.make_step(cmd, 1e-3, "rk4") for name, cmd in _commands().items()}, p, k
 
 
+@pytest.mark.slow  # two compiles of a whole step per mode; test_batch.py compares simulate_batch with vmap(simulate)
 @pytest.mark.parametrize("mode", ["position", "velocity", "attitude"])
 def test_rk4_step_equals_vmap(steps, mode):
     table, p, k = steps
     step = table[mode]
     s, n = _states(4, 1), jnp.int32(17)
-    got = soa_batch(step, STEP_FLAGS)(s, n, p, k)  # op by op: most kernels are shared between modes
+    got = jax.jit(soa_batch(step, STEP_FLAGS), compiler_options=FAST_COMPILE)(s, n, p, k)
     ref = jax.jit(_vmap(step, STEP_FLAGS), compiler_options=FAST_COMPILE)(s, n, p, k)
     _assert_close(got, ref, rtol=1e-12)
     assert is_soa_compatible(step, STEP_FLAGS, s, n, p, k) == (True, None)

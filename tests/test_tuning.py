@@ -35,6 +35,7 @@ def task():
     return dict(groups=groups, f=f, data=data, theta=theta, val=val, grad=grad, aux=aux)
 
 
+@pytest.mark.slow  # the task's forward-mode compile (~45 s); gradients of simulate: tests/test_simulate.py
 def test_forward_gradient_matches_central_differences(task):
     f, data, theta = task["f"], task["data"], task["theta"]
     prim = jax.jit(lambda th: f(th, data)[0])
@@ -46,6 +47,7 @@ def test_forward_gradient_matches_central_differences(task):
     assert np.all(rel < 1e-5), (g, fd, rel)
 
 
+@pytest.mark.slow
 def test_gradients_finite_from_near_180_degrees(task):
     # the task includes a hover recovery from 179 deg; its loss and all four sensitivities are finite
     # (and the central-difference test above checks them on the same task)

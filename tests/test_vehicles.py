@@ -141,6 +141,7 @@ def cf_study():
     return v, cfg, run
 
 
+@pytest.mark.slow  # a basin study of the Crazyflie; the vehicle-file CLI study below is in the default tier
 def test_crazyflie_recovers_from_90_degrees_and_falls_from_inverted_under_its_rotor_limit(cf_study):
     """The Crazyflie with its preset gains hovers again after a 90-degree tilt under its 0.159 N
     rotor limit (the basin study classes it converged).  Exactly inverted at rest, the thrust of

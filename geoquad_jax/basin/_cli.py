@@ -74,6 +74,7 @@ def add_study_options(p, what: str = "study"):
     :func:`study_config` reads them."""
     from .._cli_options import add_plant_options, add_vehicle_options
     from .._integrators import INTEGRATORS
+    from .._parallel import DEFAULT_CHUNK
     from ..cli import add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
 
     p.add_argument("--mode", choices=("attitude", "position", "velocity"), default="attitude")
@@ -83,7 +84,12 @@ def add_study_options(p, what: str = "study"):
     )
     p.add_argument("--dt", type=positive_float, default=2e-3, help="step [s] (default 2e-3)")
     p.add_argument("--seed", type=_seed, default=0, help="in [0, 2**32) (default 0)")
-    p.add_argument("--chunk-size", type=positive_int, default=1024, help="samples per compiled call (default 1024)")
+    p.add_argument(
+        "--chunk-size",
+        type=positive_int,
+        default=DEFAULT_CHUNK,
+        help=f"samples per compiled call (default {DEFAULT_CHUNK}, the library's; benchmarks/chunk_size.py)",
+    )
     ex = p.add_mutually_exclusive_group()
     ex.add_argument("--resume", action="store_true", help=f"continue the {what} in --out (skips finished chunks)")
     ex.add_argument("--overwrite", action="store_true", help=f"replace a {what} already in --out")

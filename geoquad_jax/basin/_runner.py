@@ -54,6 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._parallel import DEFAULT_CHUNK
 from . import _store, _study
 from ._study import BasinConfig, classify
 
@@ -67,7 +68,6 @@ __all__ = [
     "DEFAULT_MICRO",
 ]
 
-DEFAULT_CHUNK = 4096
 DEFAULT_MICRO = (
     4096  # samples per time scan on one device (larger blocks ran faster up to the share; benchmarks/NOTES.md 6c)
 )
