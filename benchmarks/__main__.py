@@ -476,7 +476,10 @@ def main(argv=None):
         results[name] = _module(name).run(cfg)
         print(f"[benchmarks] {name}: {time.perf_counter() - t0:.1f} s", flush=True)
     results["_wall_s"] = time.perf_counter() - t_all
-    path = write_results(results, cfg_name, out, "python -m benchmarks " + " ".join(argv))
+    # the command as run, with the prototype's folder (a path on this machine) written as DIR
+    shown = ["DIR" if i > 0 and argv[i - 1] == "--prototype" else x for i, x in enumerate(argv)]
+    shown = ["--prototype=DIR" if x.startswith("--prototype=") else x for x in shown]
+    path = write_results(results, cfg_name, out, "python -m benchmarks " + " ".join(shown))
     print(f"[benchmarks] wrote {path} ({results['_wall_s']:.0f} s)")
     return 0
 
