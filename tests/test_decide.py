@@ -431,6 +431,7 @@ def test_position_state_deep_inside_is_decided_and_stays(pos64):
     assert np.asarray(tr.Psi).max() <= float(b.psi_sup) * (1 + 1e-9)
 
 
+@pytest.mark.slow  # a rollout of its own; the states inside the tolerances that leave are in the default tier
 def test_trajectory_that_enters_the_tolerances_and_leaves_is_not_decided_early():
     """Sample 0: an attitude trajectory about the principal axis e1 built from the two modes of
     J11 y' = -kR x - kO y: the fast mode cancels the angular rate while the angle is inside

@@ -89,6 +89,7 @@ def test_no_recompile_for_new_values_and_no_stale_program():
     assert np.all(x3[1] < x3[0])
 
 
+@pytest.mark.slow  # (values under an outer jit: test_simulate.py's slow tier)
 def test_simulate_under_outer_jit():
     s0 = gq.State.hover(dtype=jnp.float64)
     with warnings.catch_warnings():

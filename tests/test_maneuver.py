@@ -334,8 +334,9 @@ def test_waypoint_thrust_is_eq19_toward_a_frozen_waypoint(kx):
 
 def test_section7_waypoint_thrust_inside_the_maneuver():
     man = gq.maneuvers.paper_section7()
+    control = jax.jit(lambda t, i: man.control(S_GEN, t, i, P, K))  # one compile, not one per primitive
     for idx, t, xc in ((1, 5.0, (8.0, 0.0, 0.0)), (3, 8.5, (6.0, 0.0, 0.0))):
-        out = man.control(S_GEN, jnp.asarray(t), idx, P, K)
+        out = control(jnp.asarray(t), jnp.asarray(idx, jnp.int32))
         x, v, R = (np.asarray(a) for a in (S_GEN.x, S_GEN.v, S_GEN.R))
         f = (16 * m * (x - np.asarray(xc)) + 5.6 * m * v + m * g * E3) @ (R @ E3)
         np.testing.assert_allclose(out.f, f, rtol=1e-13)

@@ -349,6 +349,7 @@ def test_maneuver_with_a_preset_vehicle(tmp_path, capsys):
     assert "vehicle fdcl" in svg and (out / "maneuver_paper.png").stat().st_size > 1000
 
 
+@pytest.mark.slow  # a study compile; the vehicle file through the CLI: test_certify_with_a_vehicle_file
 def test_basin_with_a_vehicle_file(custom_vehicle, tmp_path, capsys):
     path, d = custom_vehicle
     out = tmp_path / "b"
