@@ -339,7 +339,7 @@ def per_core(results):
     ]
     return (
         md_table(["what", "vehicle-steps/s per core", "note"], rows)
-        + f"\n\nRatio {fmt(ours / cf)}. Caveats: different CPUs (AVX-512 Xeon here, Zen 4 there), different "
+        + f"\n\nRatio {fmt(ours / cf)}. Caveats: different CPUs (this machine's in the header above, Zen 4 there), different "
         "controllers (ours computes the exact Omega_c and its derivative, about half of our step), different "
         "integrators and models, and Crazyflow's figure is theirs, not re-measured here; per-core division "
         "assumes linear scaling, which our 2-device runs show (benchmarks/NOTES.md section 8) and a 16-core "
