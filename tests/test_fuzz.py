@@ -53,7 +53,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, Phase, given, note, settings  # noqa: E402
+from hypothesis import HealthCheck, Phase, assume, given, note, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import geoquad_jax as gq  # noqa: E402
@@ -1857,6 +1857,8 @@ def _batch_s0_shapes_dtypes_call(draw, kinds):
         f = draw(st.sampled_from(STATE_FIELDS))
         spec = draw(st.sampled_from(BATCH_STATE_SHAPES[f]))
         shape = tuple(B if d == "B" else B + 1 if d == "B+1" else d for d in spec)
+        # a "wrong" shape that is the valid one for this B (("B", 3) at B = 3 is (3, B)) is no bad input
+        assume(shape != np.shape(getattr(s, f)))
         if f == "R" and len(shape) >= 2 and shape[0] == shape[1] == 3 and shape[-1] != B:
             a = np.broadcast_to(np.eye(3).reshape(3, 3, *([1] * (len(shape) - 2))), shape).astype(dtype)
         else:
