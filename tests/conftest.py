@@ -12,8 +12,8 @@ import shutil
 import tempfile
 
 # LLVM at -O0 for the tests' programs: XLA's own graph passes (fusion, layout) run as for users,
-# only machine-code optimisation is skipped, which roughly a fifth of the suite's time is
-# (compiles dominate, the horizons are short).  GEOQUAD_TEST_XLA_O0=off keeps XLA's default.
+# only machine-code optimisation is skipped (compiles dominate, the horizons are short: three
+# heavy tests alone took 62 s instead of 97 s).  GEOQUAD_TEST_XLA_O0=off keeps XLA's default.
 if os.environ.get("GEOQUAD_TEST_XLA_O0", "").strip().lower() != "off":
     _flags = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in _flags:
