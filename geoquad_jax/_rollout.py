@@ -87,6 +87,8 @@ __all__ = [
     "Batch",
     "SoAFallbackWarning",
     "rollout",
+    "rollout_lanes",
+    "lane_period",
     "make_body",
     "check_block",
     "MAX_CHECK_EVERY",
@@ -273,25 +275,13 @@ def rollout(
         summary, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit, batch=batch
     )
 
-    def inner(carry, n):  # one step, no checks (a held sample's step result is discarded)
-        s, fl, ss, hold = carry
-        s, fl, ss, parts = fast(s, fl, ss, hold, n, maneuver, params, gains)
-        return (s, fl, ss, hold), parts
-
-    if remat:
-        inner = jax.checkpoint(inner)
+    block_of = _block(fast, vboundary, K, maneuver, remat)
     m = max(K // se, 1)  # saved samples per block
 
     def block(carry, n0):
-        # the block's start and end materialized: the step never fuses with the boundary, so it
-        # compiles to the same code whatever K (a sample's values do not depend on K)
-        carry = lax.optimization_barrier(carry)
-        s0b, _, ss0b, hold = carry
-        (s1, fl1, ss1, _), parts = lax.scan(inner, carry, n0 + jnp.arange(K, dtype=jnp.int32))
-        s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
-        s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
+        carry, (parts, fix, nonfin) = block_of(carry, n0, params, gains)
         if not rec:
-            return (s, fl, ss, frozen), None
+            return carry, None
         recs = []
         for j in range(m):  # the block's saved samples (j * se steps after its start)
             st, out, idx, mode, ok = jax.tree_util.tree_map(lambda a, j=j: a[j * se], parts)
@@ -301,7 +291,7 @@ def rollout(
                 st, out = _tree_where(fix, (st0, out0), (st, out))
                 ok = jnp.where(fix, ok0 & ~nonfin, ok)
             recs.append(vrecord(n0 + j * se, st, out, idx, mode, ok, params, gains))
-        return (s, fl, ss, frozen), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *recs)
+        return carry, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *recs)
 
     params, gains = _as_values((params, gains))  # never folded into the loop (see _as_values)
     s0 = initial_rotors(s0, params, motor_limit)  # a Plant with rotor dynamics: rotors at hover
@@ -320,6 +310,190 @@ def rollout(
         carry, recs = lax.scan(group, carry, jnp.arange(n_steps // se, dtype=jnp.int32) * se)
     sN, flN, ssN, _ = carry
     return vfinish(ssN, vfinal(sN, flN, maneuver, params, gains), recs)
+
+
+def _block(fast, vboundary, K: int, maneuver, remat: bool = False):
+    """``block(carry, n0, params, gains) -> (carry, (parts, fix, nonfin))``: K steps without
+    checks, then the checks and the freeze at the block end (the module docstring).  ``n0``:
+    the block's first step index, a scalar, or one per lane, or the pair (the step's, the
+    summary's per lane) (:func:`rollout_lanes`).  The one block of both time loops."""
+
+    def inner(carry, n, p, k):  # one step, no checks (a held sample's step result is discarded)
+        s, fl, ss, hold = carry
+        s, fl, ss, parts = fast(s, fl, ss, hold, *n[:1], maneuver, p, k, *n[1:])
+        return (s, fl, ss, hold), parts
+
+    if remat:
+        inner = jax.checkpoint(inner)
+
+    def block(carry, n0, params, gains):
+        # the block's start and end materialized: the step never fuses with the boundary, so it
+        # compiles to the same code whatever K (a sample's values do not depend on K)
+        carry = lax.optimization_barrier(carry)
+        s0b, _, ss0b, hold = carry
+        n0s = tuple(jnp.asarray(a, jnp.int32) for a in (n0 if isinstance(n0, tuple) else (n0,)))
+        ns = tuple(a + jnp.arange(K, dtype=jnp.int32).reshape((K,) + (1,) * a.ndim) for a in n0s)
+        (s1, fl1, ss1, _), parts = lax.scan(lambda c, n: inner(c, n, params, gains), carry, ns)
+        s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
+        s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
+        return (s, fl, ss, frozen), (parts, fix, nonfin)
+
+    return block
+
+
+#: the longest period (steps) between two lane decisions of :func:`rollout_lanes`
+MAX_LANE_PERIOD = 128
+
+
+def lane_period(n_steps: int, K: int = 1) -> int:
+    """The period D of :func:`rollout_lanes`: the largest multiple of the block length ``K``
+    that divides ``n_steps`` and is at most ``max(MAX_LANE_PERIOD, K)``."""
+    top = max(MAX_LANE_PERIOD, K)
+    return max(d for d in range(K, min(top, n_steps) + 1, K) if n_steps % d == 0)
+
+
+def rollout_lanes(
+    maneuver,
+    s0: State,
+    params,
+    gains,
+    summary: Summary,
+    *,
+    lanes: int,
+    dt: float,
+    n_steps: int,
+    integrator: str = "rk4",
+    motor_limit: float | None = None,
+    batch: Batch,
+    decide: Callable | None = None,
+    decide_args: tuple = (),
+    check_every: int | str | None = None,
+    time_invariant: bool = False,
+):
+    """The rollouts of C samples (``s0`` with the batch C LAST, as :func:`rollout` batched)
+    on ``lanes`` lanes that refill: a lane whose sample is done takes the next sample of
+    the C, with its own clock (step index per lane), so the work is the sum of the samples'
+    decision times rather than C x ``n_steps``.  Returns ``(result, decided_step,
+    steps_run)``: ``summary.finalize``'s result for the C samples (batch last), the step at
+    which each was decided early as converged (-1: not decided early) and the steps each
+    sample ran (int32; ``n_steps`` for one that ran the whole horizon).
+
+    A sample is done at a decision time (every :func:`lane_period` steps, a multiple of the
+    block length) when (a) it reached ``n_steps``; (b) ``summary.stop`` holds (terminal: the
+    summary must not change after that, as the basin study's does not; the state is the one
+    the full-horizon rollout holds); or (c) ``decide(state, out, summary_state, p, k,
+    *decide_args)`` (single vehicle; ``out`` the ControlOutput at that sample) says the
+    summary's result at ``n_steps`` is known already.  Its result is then
+    ``summary.finalize`` of its summary state with the final sample (control recomputed at
+    n = ``n_steps``) taken at its present state.  Inputs: the summary has no ``record``;
+    ``batch.params`` / ``batch.gains``: one vehicle per sample (gathered per lane);
+    ``batch.maneuver`` is not supported.  Every sample runs the steps of :func:`rollout`
+    (the same block), so for a sample not decided early every value equals the
+    full-horizon rollout's (tests/test_lanes.py compares them bit for bit).
+
+    ``time_invariant``: the caller states that the maneuver's command does not depend on
+    time (a constant command); the step is then given one common step index for all lanes
+    (its result does not depend on it) and only the summary sees each lane's own, which
+    keeps the step's program that of :func:`rollout` (a per-lane time made it ~20 % slower).
+    """
+    if summary.record is not None:
+        raise ValueError("rollout_lanes: a summary with records (save_every) cannot refill lanes")
+    if batch is None or batch.maneuver:
+        raise ValueError("rollout_lanes needs a Batch without a batched maneuver")
+    K = check_block(n_steps, 1, check_every)
+    D = lane_period(n_steps, K)
+    pb, kb = batch.params, batch.gains
+    fast, vboundary, _, vfinal, vinit, vflags0, vfinish = _pieces(
+        summary,
+        dt=dt,
+        n_steps=n_steps,
+        integrator=integrator,
+        motor_limit=motor_limit,
+        batch=batch,
+        lane_clock="summary" if time_invariant else True,
+    )
+    block = _block(fast, vboundary, K, maneuver)
+    one = lambda f, ax: batched(f, ax, batch.layout, 0)  # noqa: E731
+    vstop = one(summary.stop, (True,)) if summary.stop is not None else None
+    vdecide = None
+    if decide is not None:
+
+        def dec(s, ss, n, p, k, *a):
+            out = make_step(maneuver, dt, integrator, motor_limit).sample(s, n, p, k)[0]
+            return decide(s, out, ss, p, k, *a)
+
+        vdecide = one(dec, (True, True, True, pb, kb) + (False,) * len(decide_args))
+
+    C = jax.tree_util.tree_leaves(s0)[0].shape[-1]
+    L = int(min(max(int(lanes), 1), C))
+    params, gains = _as_values((params, gains))
+    s0 = initial_rotors(s0, params, motor_limit)
+    fl0 = vflags0(s0, params, gains).astype(jnp.int32)
+    ss0 = vinit(s0)
+    take = lambda t, i: jax.tree_util.tree_map(lambda a: jnp.take(a, i, axis=-1), t)  # noqa: E731
+
+    def load(ids, fresh, lane):  # lanes where `fresh` take sample ids (C: idle, held)
+        g = jnp.minimum(ids, C - 1)
+        new = (
+            take(s0, g),
+            take(fl0, g),
+            take(ss0, g),
+            take(params, g) if pb else params,
+            take(gains, g) if kb else gains,
+        )
+        if lane is None:
+            s, fl, ss, p, k = new
+            n = jnp.zeros(L, jnp.int32)
+        else:
+            s, fl, ss, p, k, n = lane
+            s, fl, ss = _tree_where(fresh, new[:3], (s, fl, ss))
+            p = _tree_where(fresh, new[3], p) if pb else p
+            k = _tree_where(fresh, new[4], k) if kb else k
+            n = jnp.where(fresh, 0, n)
+        return s, fl, ss, p, k, n
+
+    s, fl, ss, p, k, n = load(jnp.arange(L, dtype=jnp.int32), None, None)
+    hold = (fl & FLAG_NONFINITE) != 0
+    res_shape = jax.eval_shape(lambda: vfinish(ss, vfinal(s, fl, maneuver, p, k), None))
+    buf = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape[:-1] + (C,), a.dtype), res_shape)
+    # the carry holds the per-lane params / gains only where they are per sample (shared ones
+    # stay closed over, as in rollout)
+    pk = (p if pb else None, k if kb else None)
+    sid = jnp.arange(L, dtype=jnp.int32)
+    bufs = (buf, jnp.full((C,), -1, jnp.int32), jnp.zeros((C,), jnp.int32))
+    carry = ((s, fl, ss, hold), pk, n, sid, jnp.asarray(L, jnp.int32), bufs)
+
+    def cond(c):
+        return jnp.any(c[3] < C)
+
+    def body(c):
+        (s, fl, ss, hold), (pl, kl), n, sid, nxt, (buf, dstep, srun) = c
+        p = pl if pb else params
+        k = kl if kb else gains
+        active = sid < C
+        offs = jnp.arange(D // K, dtype=jnp.int32) * K
+        xs = n[None, :] + offs[:, None]
+        if time_invariant:  # the step's index: any common one; the summary's: the lane's
+            xs = (offs, xs)
+        (s, fl, ss, hold), _ = lax.scan(lambda cc, n0: block(cc, n0, p, k), (s, fl, ss, hold), xs)
+        n = n + D
+        finished = n >= n_steps
+        terminal = vstop(ss) if vstop is not None else jnp.zeros(L, bool)
+        early = jnp.zeros(L, bool) if vdecide is None else vdecide(s, ss, n, p, k, *decide_args)
+        early = early & ~finished & ~terminal
+        done = active & (finished | terminal | early)
+        res = vfinish(ss, vfinal(s, fl, maneuver, p, k), None)
+        at = jnp.where(done, sid, C)  # C: out of bounds, dropped
+        buf = jax.tree_util.tree_map(lambda b, r: b.at[..., at].set(r, mode="drop"), buf, res)
+        dstep = dstep.at[at].set(jnp.where(early, n, -1), mode="drop")
+        srun = srun.at[at].set(n, mode="drop")
+        new = jnp.minimum(jnp.where(done, nxt + jnp.cumsum(done, dtype=jnp.int32) - 1, sid), C)
+        nxt = nxt + jnp.sum(done, dtype=jnp.int32)
+        s, fl, ss, p, k, n = load(new, done, (s, fl, ss, p, k, n))
+        hold = jnp.where(done, (fl & FLAG_NONFINITE) != 0, hold) | (new >= C)
+        return (s, fl, ss, hold), (p if pb else None, k if kb else None), n, new, nxt, (buf, dstep, srun)
+
+    return lax.while_loop(cond, body, carry)[5]
 
 
 def _as_values(tree):
@@ -342,13 +516,16 @@ def _single_pieces(summary: Summary, dt, n_steps, integrator, motor_limit):
     """The single-vehicle pieces of a rollout: ``fast`` (one step, no checks), ``boundary``
     (the checks and the freeze at a block boundary), ``record_of``, ``final``, ``flags0``."""
 
-    def fast(s, fl, ss, hold, n, man, p, k):
+    def fast(s, fl, ss, hold, n, man, p, k, *n_lane):
+        # n_lane (rollout_lanes with a time-invariant command): the summary's clock, one per lane,
+        # while the step itself is given n (its result does not depend on it)
         step = make_step(man, dt, integrator, motor_limit)
         s_next, out, idx, mode = step(s, n, p, k)
         fl = fl | out.flags
         ok = finite_state(s_next)  # for summaries that read info.finite (dead code otherwise)
         out = out.replace(flags=fl)
-        ss = summary.update(ss, StepInfo(n=n, state=s, out=out, segment=idx, mode=mode, finite=ok, params=p, gains=k))
+        ni = n_lane[0] if n_lane else n
+        ss = summary.update(ss, StepInfo(n=ni, state=s, out=out, segment=idx, mode=mode, finite=ok, params=p, gains=k))
         parts = (s, out, idx, mode, ok) if summary.record is not None else None
         return _tree_where(hold, s, s_next), fl, ss, parts
 
@@ -392,9 +569,19 @@ def _single_pieces(summary: Summary, dt, n_steps, integrator, motor_limit):
     return fast, boundary, record_of, final, flags0
 
 
-def _pieces(summary: Summary, *, dt, n_steps, integrator="rk4", motor_limit=None, batch: Batch | None = None):
+def _pieces(
+    summary: Summary,
+    *,
+    dt,
+    n_steps,
+    integrator="rk4",
+    motor_limit=None,
+    batch: Batch | None = None,
+    lane_clock: bool = False,
+):
     """The pieces :func:`rollout` scans, batched as ``batch`` says: ``(fast, boundary,
-    record, final, init, flags0, finish)``."""
+    record, final, init, flags0, finish)``.  ``lane_clock``: the step index is one per lane
+    (batched), as :func:`rollout_lanes` needs."""
     fast, boundary, record_of, final, flags0 = _single_pieces(summary, dt, n_steps, integrator, motor_limit)
 
     def finish(ss, fin, recs):
@@ -404,7 +591,12 @@ def _pieces(summary: Summary, *, dt, n_steps, integrator="rk4", motor_limit=None
     if b is None:
         return fast, boundary, record_of, final, summary.init, flags0, finish
     mb, pb, kb = b.maneuver, b.params, b.gains
-    vfast = batched(fast, (True, True, True, True, False, mb, pb, kb), b.layout, b.min_fanout, b.dup_cost)
+    if lane_clock == "summary":  # the step at a common n, the summary at each lane's own
+        vfast = batched(fast, (True, True, True, True, False, mb, pb, kb, True), b.layout, b.min_fanout, b.dup_cost)
+    else:
+        vfast = batched(
+            fast, (True, True, True, True, bool(lane_clock), mb, pb, kb), b.layout, b.min_fanout, b.dup_cost
+        )
     # the once-per-block and once-per-rollout pieces in the same layout (no materialization
     # pass): element-wise over the batch, so a sample's result does not depend on the batch
     # size or chunking

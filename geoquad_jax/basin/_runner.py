@@ -95,7 +95,9 @@ def _versions() -> dict:
 # the compiled chunk function
 
 
-def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batch: int | None = None):
+def compile_chunk(
+    config: BasinConfig, chunk_size: int, devices=None, micro_batch: int | None = None, lanes: int | None = None
+):
     """``(run, padded)``: ``run(indices) -> dict`` of per-sample numpy arrays (sample axis first)
     for one chunk of ``chunk_size`` global sample indices, compiled (and cached) up front.
 
@@ -107,12 +109,14 @@ def compile_chunk(config: BasinConfig, chunk_size: int, devices=None, micro_batc
     (padding is the runner's business).
     """
     p, k = _study.cast_params(config)
-    fn = _study.make_chunk_fn(config)
+    if lanes is not None and (isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes <= 0):
+        raise ValueError(f"lanes must be a positive integer or None, got {lanes!r}")
+    fn = _study.make_chunk_fn(config, lanes=None if lanes is None else int(lanes))
     # the program depends on neither N nor the values of params and gains (its arguments: new
     # gains reuse it, as a sweep's cells do)
     cfg_key = {k_: v for k_, v in config.to_dict().items() if k_ not in ("n_samples", "params", "gains")}
     # the command's tree structure holds its callables (kept alive with the cache entry: no stale program)
-    key = ("basin", json.dumps(cfg_key, sort_keys=True), jax.tree_util.tree_structure(config.command))
+    key = ("basin", json.dumps(cfg_key, sort_keys=True), jax.tree_util.tree_structure(config.command), lanes)
     return compile_program(fn, key, (p, k), config.dtype, chunk_size, devices, micro_batch)
 
 
@@ -316,6 +320,7 @@ def run_study(
     micro_batch: int | None = None,
     accept_command_change: bool = False,
     vehicle: dict | None = None,
+    lanes: int | None = None,
 ) -> StudyResult:
     """Run (or resume) a basin study.
 
@@ -345,6 +350,9 @@ def run_study(
         rest is computed with this one, and the manifest records the earlier command(s) in
         ``accepted_command_changes`` and, per chunk, the ``command_fingerprint`` it ran (the
         folder then mixes experiments on purpose; :func:`load_study` warns about it).
+      lanes: with early decisions (``config.early_decisions``), the lanes per block of
+        ``micro_batch`` samples (a speed knob; default None: ceil(block / 8), at least 64;
+        results do not depend on it).
       vehicle: the record of the vehicle and gains (``geoquad_jax.vehicles.record``, with the
         sources of each value) to store in the manifest's ``"vehicle"``; default: the record of
         the config's params, gains and motor limit.  (Descriptive: not part of the config.)
@@ -386,6 +394,7 @@ def run_study(
         "process_count": pc,
         "versions": _versions(),
         "vehicle": vehicle if vehicle is not None else _vehicle_record(config),
+        "early_decisions": _early_record(config),
         "chunks": {},
     }
     timing = {
@@ -472,7 +481,7 @@ def run_study(
         if isinstance(config, SweepConfig):  # one program for every cell (per rotor limit)
             run, padded = config.compile_chunk(chunk_size, devices, micro_batch)
         else:
-            run, padded = compile_chunk(config, chunk_size, devices, micro_batch)
+            run, padded = compile_chunk(config, chunk_size, devices, micro_batch, lanes)
         timing["compile_s"] = time.perf_counter() - t0
         bar = None
         if progress:
@@ -512,6 +521,8 @@ def run_study(
                 timing["write_s"] += time.perf_counter() - t2
                 timing["chunks"] += 1
                 timing["samples"] += len(res["index"])
+                if "steps_run" in res:
+                    timing["steps_run"] = timing.get("steps_run", 0) + int(np.sum(res["steps_run"], dtype=np.int64))
                 if bar is not None:
                     bar.update(len(res["index"]))
         finally:
@@ -524,6 +535,14 @@ def run_study(
 
         write_summary(result, out)
     return result
+
+
+def _early_record(config) -> dict:
+    """The manifest's record of early decisions: on or off, why, and the rule's constants."""
+    if not isinstance(config, BasinConfig):
+        return {"on": False, "reason": "off (a sweep: per-cell decisions are not made)"}
+    rule, reason = _study.early_rule(config)
+    return {"on": rule is not None, "reason": reason, "rule": rule.describe() if rule is not None else None}
 
 
 def _vehicle_record(config: BasinConfig) -> dict:

@@ -196,6 +196,12 @@ class BasinConfig:
     plant: a :class:`~geoquad_jax._plant.PlantSpec` (or its dict) of the vehicle flown apart
     from the controller's ``params``: mixer, rotor lag, mismatch (sampled per sample),
     disturbances, gusts, sensor noise; None (or the trivial spec): the model itself.
+    early_decisions: decide a sample converged before t_final where the rule of
+    ``basin._decide`` proves it, and give its lane the next sample (docs/basins.md, "Early
+    decisions"); False: every sample runs the whole horizon (``--full-horizon``).  Only the
+    ``final_*`` fields of a sample decided early differ (taken at its ``decided_step``);
+    where the rule is off for the study (its ``reason``), the study runs the full horizon.
+    (``from_dict`` of a config written before this field: False.)
     """
 
     mode: str = "attitude"
@@ -228,6 +234,7 @@ class BasinConfig:
     command: Any = None
     dtype: str = "float32"
     plant: Any = None
+    early_decisions: bool = True
 
     def __post_init__(self):
         from .._integrators import INTEGRATORS
@@ -285,6 +292,9 @@ class BasinConfig:
         set_("psi1", psi1)
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if not isinstance(self.early_decisions, (bool, np.bool_)):
+            raise TypeError(f"early_decisions must be True or False, got {self.early_decisions!r}")
+        set_("early_decisions", bool(self.early_decisions))
         # keep host copies (numpy float64) so the config is independent of the jax dtype setting
         host = lambda t: jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
         with jax.enable_x64(True):
@@ -372,6 +382,8 @@ class BasinConfig:
                 if v is None:
                     continue  # the model itself: recorded as before plants existed (same key)
                 v = v.to_dict()
+            elif f.name == "early_decisions" and not v:
+                continue  # the full horizon: recorded as before early decisions existed (same key)
             d[f.name] = v
         d["command_fingerprint"] = command_fingerprint_of(d["command"])
         return d
@@ -402,6 +414,7 @@ class BasinConfig:
         d = dict(d)
         for k in _FALL_KEYS:  # a config written before the FELL class has no workspace rule
             d.setdefault(k, None)
+        d.setdefault("early_decisions", False)  # written before early decisions: the full horizon
         stored = d.pop("command", None)
         stored_fp = d.pop("command_fingerprint", None)
         d["params"] = QuadParams(**{k: np.asarray(v) for k, v in d["params"].items()})
@@ -645,7 +658,10 @@ def _initial(config: BasinConfig):
     return init
 
 
-def _results(ic, out0, summ, eN, nrm) -> dict:
+def _results(ic, out0, summ, eN, nrm, decided=None, steps_run=None, n_steps=0) -> dict:
+    if decided is None:  # the full horizon: no sample decided early
+        decided = jnp.full(jnp.shape(summ.last_bad), -1, jnp.int32)
+        steps_run = jnp.full(jnp.shape(summ.last_bad), n_steps, jnp.int32)
     return dict(
         index=ic.index,
         theta0=ic.theta,
@@ -675,6 +691,8 @@ def _results(ic, out0, summ, eN, nrm) -> dict:
         stop_step=summ.stop_step,
         flags=summ.flags,
         outside=summ.outside,
+        decided_step=decided,
+        steps_run=steps_run,
     )
 
 
@@ -698,7 +716,7 @@ def make_sample_fn(config: BasinConfig):
         ic, out0 = init(index, p, k)
         pl = sample_plant(config, p, index)
         summ, eN = rollout(config.command, ic.state, pl, k, summary, **_rollout_kw(config))
-        return _results(ic, out0, summ, eN, lambda a: jnp.sqrt(jnp.sum(a * a)))
+        return _results(ic, out0, summ, eN, lambda a: jnp.sqrt(jnp.sum(a * a)), n_steps=config.n_steps)
 
     return fn
 
@@ -710,9 +728,18 @@ def make_chunk_fn(
     cell_size: int | None = None,
     params_batched: bool = False,
     gains_batched: bool = False,
+    lanes: int | None = None,
 ):
     """``fn(indices int32[B], params, gains) -> dict`` of per-sample results with the sample
     axis LAST: the study's rollout for a batch (:func:`make_sample_fn` batched).
+
+    With ``config.early_decisions`` and the rule of ``basin._decide`` on for the study
+    (:func:`early_rule`), the B samples run on ``lanes`` lanes that refill
+    (``geoquad_jax._rollout.rollout_lanes``; default ceil(B / LANE_DIVISOR), at least
+    MIN_LANES): a sample decided converged early gives its lane the next one, and its
+    ``final_*`` fields are those at its ``decided_step``.  Every other field equals the
+    full-horizon rollout's.  (Not in a sweep (``cell_size``): a sweep runs the full
+    horizon.)
 
     The initial conditions are sampled per index (``jax.vmap``), then the rollout runs
     batched (``layout="soa"``: struct-of-arrays; ``"vmap"``: plain ``jax.vmap``), the batch
@@ -725,7 +752,7 @@ def make_chunk_fn(
     (gathered per sample; the rollout then batches them per vehicle).  The results then hold
     ``index`` (global), ``cell`` and ``sample``.
     """
-    from .._rollout import Batch, batched, rollout
+    from .._rollout import Batch, batched, rollout, rollout_lanes
 
     cfg = config
     pb, kb = (bool(params_batched), bool(gains_batched)) if cell_size is not None else (False, False)
@@ -747,6 +774,7 @@ def make_chunk_fn(
     bkw = dict(layout=layout, params=pr, gains=kb)
     batch = Batch(**bkw) if min_fanout is None else Batch(**bkw, min_fanout=min_fanout)
     plants = jax.vmap(lambda p, i: sample_plant(cfg, p, i), in_axes=(None, -1), out_axes=-1)
+    rule = early_rule(cfg)[0] if cell_size is None else None  # (a sweep runs the full horizon)
 
     def fn(indices, p, k):
         sidx = indices
@@ -762,14 +790,55 @@ def make_chunk_fn(
         if has_plant:
             p = plants(p, indices)
         out0 = control0(ic.state, p, k)
-        summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
+        decided = steps_run = None
+        if rule is None:
+            summ, eN = rollout(config.command, ic.state, p, k, summary, batch=batch, **_rollout_kw(config))
+        else:
+            C = indices.shape[-1]
+            n_lanes = max(-(-C // LANE_DIVISOR), min(C, MIN_LANES)) if lanes is None else lanes
+            (summ, eN), decided, steps_run = rollout_lanes(
+                config.command,
+                ic.state,
+                p,
+                k,
+                summary,
+                lanes=n_lanes,
+                batch=batch,
+                decide=rule.converged,
+                decide_args=(rule.constants(p, k),),
+                time_invariant=True,  # the rule needs a constant command
+                **_rollout_kw(config),
+            )
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
-        res = _results(ic, out0, summ, eN, nrm)
+        res = _results(ic, out0, summ, eN, nrm, decided, steps_run, cfg.n_steps)
         if cell_size is not None:
             res.update(index=indices, cell=cell, sample=sidx)
         return res
 
     return fn
+
+
+#: lanes of the refilling rollout per sample of a micro-batch (1 / LANE_DIVISOR), and the least
+#: number of lanes (benchmarks/lanes.py measured them)
+LANE_DIVISOR = 8
+MIN_LANES = 64
+
+
+def early_rule(cfg: BasinConfig):
+    """``(rule, reason)``: the study's early-decision rule (``basin._decide.decision_rule``)
+    when the study decides early, else None and why not (``early_decisions=False``; the
+    rule is off for the study, its reason; a horizon of one decision period)."""
+    if not cfg.early_decisions:
+        return None, "off (early_decisions=False, --full-horizon)"
+    from .._rollout import lane_period
+    from ._decide import decision_rule
+
+    rule = decision_rule(cfg)
+    if not rule.enabled:
+        return None, f"off for this study: {rule.reason}"
+    if cfg.n_steps < 2 * lane_period(cfg.n_steps):
+        return None, f"off: the horizon ({cfg.n_steps} steps) is one decision period"
+    return rule, "on"
 
 
 def sample_plant(cfg: BasinConfig, p, index):
