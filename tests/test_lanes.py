@@ -108,3 +108,15 @@ def test_cli_full_horizon_flag():
     for extra, on in (([], True), (["--full-horizon"], False)):
         args = build_parser().parse_args(["basin", "--out", "x", "--samples", "8", *extra])
         assert study_config(args, None, None, None).early_decisions is on
+
+
+def test_summary_reports_the_decisions(runs):
+    _, early_cfg, full, early, out = runs
+    s = early.summary()
+    assert s["decided_early"] == int((early.data["decided_step"] >= 0).sum())
+    frac = early.data["steps_run"].sum() / (early.n * early_cfg.n_steps)
+    assert s["steps_computed_fraction"] == pytest.approx(frac) and frac < 0.9
+    assert full.summary()["steps_computed_fraction"] == 1.0 and full.summary()["decided_early"] == 0
+    table = early.summary_table()
+    assert "early decisions on:" in table and f"{100 * frac:.1f} %" in table
+    assert "early decisions off" in full.summary_table()

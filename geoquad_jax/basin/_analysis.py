@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from ..certificates import REGIONS, certified_regions
-from ._study import CLASS_NAMES, CONVERGED, DIVERGED, FELL, NONFINITE, NOT_CONVERGED
+from ._study import CLASS_NAMES, CONVERGED, DIVERGED, FELL, NONFINITE, NOT_CONVERGED, BasinConfig, early_rule
 
 __all__ = [
     "wilson_interval",
@@ -161,10 +161,17 @@ def summarize(result, psi1=None, max_list: int = 20, gain_cert=_COMPUTE) -> dict
         "psi1": cfg.psi1 if psi1 is None else psi1,
     }
     out["gain_certificate"] = gain_certificate(result, out["psi1"]) if gain_cert is _COMPUTE else gain_cert
+    if "steps_run" in d and isinstance(cfg, BasinConfig):  # (chunks written before early decisions: no field)
+        dec = np.asarray(d["decided_step"]) >= 0
+        out["early_decisions"] = early_rule(cfg)[1]
+        out["decided_early"] = int(dec.sum())
+        out["steps_computed_fraction"] = float(
+            np.sum(np.asarray(d["steps_run"], np.float64)) / (len(dec) * cfg.n_steps)
+        )
     t = getattr(result, "timing", None) or {}
     if t.get("run_s"):
         out["samples_per_s"] = t["samples"] / t["run_s"]
-        out["vehicle_steps_per_s"] = t["samples"] * cfg.n_steps / t["run_s"]
+        out["vehicle_steps_per_s"] = t["samples"] * cfg.n_steps / t["run_s"]  # the effective rate
     return out
 
 
@@ -282,8 +289,17 @@ def summary_table(result, psi1=None) -> str:
             f"  gain conditions {g['conditions']} at psi1={g['psi1']:g}, B={g['B']:.4g}: margin {g['margin']:.4g} -> "
             f"{verdict}"
         )
+    if "early_decisions" in s:
+        lines.append(
+            f"  early decisions {s['early_decisions']}: {s['decided_early']} samples decided converged before "
+            f"t_final; {100.0 * s['steps_computed_fraction']:.1f} % of the samples x {result.config.n_steps} "
+            "vehicle-steps computed"
+        )
     if "samples_per_s" in s:
-        lines.append(f"  rate: {s['samples_per_s']:.1f} samples/s = {s['vehicle_steps_per_s']:.3g} vehicle-steps/s")
+        lines.append(
+            f"  rate: {s['samples_per_s']:.1f} samples/s = {s['vehicle_steps_per_s']:.3g} vehicle-steps/s "
+            "(samples x horizon steps / run time)"
+        )
     return "\n".join(lines)
 
 

@@ -161,23 +161,6 @@ def study_config(args, params, gains, motor_limit, n_samples=None, plant=None):
     )
 
 
-def effort_line(res) -> str:
-    """One line on what the samples run now cost: the effective rate (samples x horizon steps
-    per second of run time) and the fraction of those vehicle-steps actually computed (early
-    decisions, docs/basins.md)."""
-    from ._study import early_rule
-
-    cfg, t = res.config, res.timing
-    how = f"early decisions {early_rule(cfg)[1]}"
-    nominal = t["samples"] * cfg.n_steps
-    rate = nominal / t["run_s"] if t["run_s"] > 0 else float("nan")
-    line = f"{how}: effective rate {rate:.3g} vehicle-steps/s (samples x {cfg.n_steps} steps / run time)"
-    ran = t.get("steps_run")
-    if ran is not None and nominal:
-        line += f", {100.0 * ran / nominal:.1f} % of them computed"
-    return line
-
-
 def add_parser(subparsers):
     from ..cli import add_common, nonneg_int, positive_float, positive_int
 
@@ -435,7 +418,6 @@ def run(args) -> int:
     t = res.timing
     if t.get("samples"):
         print(f"  compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s for {t['samples']} new samples")
-        print(f"  {effort_line(res)}")
     print(f"  wrote {os.path.join(args.out, 'summary.txt')}")
     if not args.no_plots:
         for p in plot_study(res, args.out, formats=args.format):

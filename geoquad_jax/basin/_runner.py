@@ -521,8 +521,6 @@ def run_study(
                 timing["write_s"] += time.perf_counter() - t2
                 timing["chunks"] += 1
                 timing["samples"] += len(res["index"])
-                if "steps_run" in res:
-                    timing["steps_run"] = timing.get("steps_run", 0) + int(np.sum(res["steps_run"], dtype=np.int64))
                 if bar is not None:
                     bar.update(len(res["index"]))
         finally:
