@@ -638,10 +638,11 @@ def test_summary_on_hand_made_results():
 @pytest.mark.slow
 def test_struct_of_arrays_study_equals_vmap_of_single_sample(small_cfg):
     """The study runs the single-sample rollout batched struct-of-arrays (make_chunk_fn);
-    in float64 it must equal jax.vmap of the readable single-sample function to 1e-10."""
+    in float64 it must equal jax.vmap of the readable single-sample function to 1e-10 (the
+    full horizon: the single-sample function has no lanes; tests/test_lanes.py compares them)."""
     from geoquad_jax.basin import _study
 
-    cfg = small_cfg.replace(dtype="float64")
+    cfg = small_cfg.replace(dtype="float64", early_decisions=False)
     p, k = _study.cast_params(cfg)
     idx = jnp.arange(16, dtype=jnp.int32)
     soa = jax.jit(_study.make_chunk_fn(cfg, layout="soa"))(idx, p, k)

@@ -351,7 +351,7 @@ def run_study(
         ``accepted_command_changes`` and, per chunk, the ``command_fingerprint`` it ran (the
         folder then mixes experiments on purpose; :func:`load_study` warns about it).
       lanes: with early decisions (``config.early_decisions``), the lanes per block of
-        ``micro_batch`` samples (a speed knob; default None: ceil(block / 8), at least 64;
+        ``micro_batch`` samples (a speed knob; default None: ceil(block / 4), at least 512;
         results do not depend on it).
       vehicle: the record of the vehicle and gains (``geoquad_jax.vehicles.record``, with the
         sources of each value) to store in the manifest's ``"vehicle"``; default: the record of

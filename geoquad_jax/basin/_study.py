@@ -818,10 +818,11 @@ def make_chunk_fn(
     return fn
 
 
-#: lanes of the refilling rollout per sample of a micro-batch (1 / LANE_DIVISOR), and the least
-#: number of lanes (benchmarks/lanes.py measured them)
-LANE_DIVISOR = 8
-MIN_LANES = 64
+#: lanes of the refilling rollout per sample of a block (1 / LANE_DIVISOR), and the least number
+#: of lanes: narrower blocks step at a lower rate per vehicle (benchmarks/chunk_size.json), so
+#: lanes stay at least 512 wide (benchmarks/lanes.json measured the choice)
+LANE_DIVISOR = 4
+MIN_LANES = 512
 
 
 def early_rule(cfg: BasinConfig):
