@@ -11,13 +11,21 @@ import os
 import shutil
 import tempfile
 
-# LLVM at -O0 for the tests' programs: XLA's own graph passes (fusion, layout) run as for users,
-# only machine-code optimisation is skipped (compiles dominate, the horizons are short: three
-# heavy tests alone took 62 s instead of 97 s).  GEOQUAD_TEST_XLA_O0=off keeps XLA's default.
+# Compile-time settings for the tests' programs (compiles dominate, the horizons are short).
+# XLA's own graph passes (fusion, layout) run as for users; only code generation is cheaper:
+# LLVM at -O0, machine-code optimisation skipped (three heavy tests alone took 62 s instead of
+# 97 s), and XLA:CPU's older loop emitters for fused computations instead of its MLIR fusion
+# emitters (measured: a simulate compile 10.4 -> 5.1 CPU-s, a basin chunk 13.6 -> 6.9 CPU-s;
+# results agree to rounding).  SUITE_XLA_FLAGS are the flags added; children that must see the
+# bits as users get them drop them (tests/test_batch.py).  GEOQUAD_TEST_XLA_O0=off keeps
+# XLA's defaults.
+SUITE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 if os.environ.get("GEOQUAD_TEST_XLA_O0", "").strip().lower() != "off":
     _flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" not in _flags:
-        os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
+    for _f in SUITE_XLA_FLAGS:
+        if _f.split("=")[0] not in _flags:
+            _flags = (_flags + " " + _f).strip()
+    os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402  (after XLA_FLAGS: the CPU backend reads them when it starts)
 

@@ -567,7 +567,7 @@ def test_two_processes_jax_distributed(reference, tmp_path):
     env = dict(os.environ)
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env["JAX_PLATFORMS"] = "cpu"
-    # the parent's XLA flags (the suite's -O0: the bytes must match the in-process run) without a device count
+    # the parent's XLA flags (the suite's code generation: the bytes must match the in-process run) without a device count
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
     procs = [
         subprocess.Popen(

@@ -445,7 +445,7 @@ def test_sigkill_and_resume(tmp_path):
     env = dict(os.environ)
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env["JAX_PLATFORMS"] = "cpu"
-    # the parent's XLA flags (the suite's -O0: the bytes must match the in-process run) without a device count
+    # the parent's XLA flags (the suite's code generation: the bytes must match the in-process run) without a device count
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
     env[_store.TEST_WRITE_SLEEP_ENV] = "manifest=0.4,chunk=0.4"
     # the children share a persistent compilation cache (the first child's compile, ~5-10 s,

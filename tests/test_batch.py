@@ -273,8 +273,9 @@ def devices_verdict():
     """devices=1 vs 2 (host devices are fixed when JAX starts: a subprocess) and chunk_size 64 /
     128 / 4096, float32, B = 200; the subprocess compares the results bit for bit."""
     env = dict(os.environ)
-    # the bits as users get them: XLA's default optimisation (not the suite's -O0), 2 host devices
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f]
+    # the bits as users get them: XLA's default code generation (not the suite's), 2 host devices
+    suite = ("xla_backend_optimization_level", "xla_cpu_use_fusion_emitters")
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not any(s in f for s in suite)]
     env["XLA_FLAGS"] = " ".join([*flags, "--xla_force_host_platform_device_count=2"])
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env["JAX_PLATFORMS"] = "cpu"
