@@ -29,8 +29,9 @@ def _leaves_close(a, b, rtol, atol=0.0):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
 
 
-def ex2_summary(dt):
-    """Counts the steps and integrates ||e_x||^2 (left Riemann sum); records (n, e_x, x)."""
+def ex2_summary(dt, stop_at=None):
+    """Counts the steps and integrates ||e_x||^2 (left Riemann sum); records (n, e_x, x).
+    ``stop_at``: stop() once the count reaches it (may be traced; none: no stop())."""
 
     def init(s0):
         return jnp.zeros((), jnp.int32), jnp.zeros((), s0.x.dtype)
@@ -41,10 +42,16 @@ def ex2_summary(dt):
 
     def finalize(ss, fin, recs):
         c, acc = ss
-        return dict(count=c, ie2=acc, n_final=fin.n, x_final=fin.state.x, recs=recs)
+        return dict(
+            count=c, ie2=acc, n_final=fin.n, x_final=fin.state.x, s_final=fin.state, flags=fin.out.flags, recs=recs
+        )
 
     return gq.Summary(
-        init=init, update=update, finalize=finalize, record=lambda info: (info.n, info.out.ex, info.state.x)
+        init=init,
+        update=update,
+        finalize=finalize,
+        record=lambda info: (info.n, info.out.ex, info.state.x),
+        stop=None if stop_at is None else (lambda ss: ss[0] >= stop_at),
     )
 
 
@@ -53,10 +60,14 @@ def hover_traj():
     return gq.simulate(S_TILT, HOVER, P, K, dt=DT, t_final=N * DT)
 
 
+# one compiled rollout (checks at every step, the default) for the protocol and the stop() tests:
+# the step count at which stop() turns true is an argument (N + 1: never, the count ends at N)
+RUN_STOP_AT = jax.jit(lambda s, p, k, stop_at: gq.rollout(HOVER, s, p, k, ex2_summary(DT, stop_at), dt=DT, n_steps=N))
+
+
 def test_summary_protocol_equals_the_trajectory(hover_traj):
     tr = hover_traj
-    run = jax.jit(lambda s, p, k: gq.rollout(HOVER, s, p, k, ex2_summary(DT), dt=DT, n_steps=N))
-    res = run(S_TILT, P, K)
+    res = RUN_STOP_AT(S_TILT, P, K, N + 1)
     assert int(res["count"]) == N and int(res["n_final"]) == N
     ex = np.asarray(tr.ex)
     want = DT * np.sum(ex[:-1] ** 2)
@@ -116,18 +127,8 @@ def test_stop_freezes_the_sample(hover_traj):
     """With checks at every step, a summary's stop() freezes the state from the next step on
     (without FLAG_NONFINITE)."""
     tr = hover_traj
-
-    def finalize(ss, fin, recs):
-        return ss, fin.state, fin.out.flags, recs
-
-    summ = gq.Summary(
-        init=lambda s0: jnp.zeros((), jnp.int32),
-        update=lambda c, info: c + 1,
-        finalize=finalize,
-        record=lambda info: info.state.x,
-        stop=lambda c: c >= 10,
-    )
-    count, sN, flags, xs = jax.jit(lambda s: gq.rollout(HOVER, s, P, K, summ, dt=DT, n_steps=N, check_every=1))(S_TILT)
+    res = RUN_STOP_AT(S_TILT, P, K, 10)
+    count, sN, flags, xs = res["count"], res["s_final"], res["flags"], res["recs"][2]
     assert int(count) == N  # the summary keeps being updated
     x = np.asarray(tr.state.x)
     # stop() turns true after the update of step 9: the state is held at sample 9 from then on
