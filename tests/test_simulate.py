@@ -227,9 +227,26 @@ def _loss(kvec, R, m, s0):
     return jnp.mean(jnp.sum(tr.ex**2, axis=1)) + jnp.mean(tr.Psi)
 
 
-# one forward-mode Jacobian (4 gains, R, m) and one primal, compiled once for the two tests below
-JAC = jax.jit(jax.jacfwd(_loss, argnums=(0, 1, 2)))
-LOSS = jax.jit(_loss)
+def _loss_and_jac(kvec, R, m, s0):
+    """(loss, its forward-mode Jacobian in the 4 gains, R and m): one program for the value (the
+    central differences below) and the derivative."""
+    both = lambda kv, r, mm: (_loss(kv, r, mm, s0),) * 2  # noqa: E731  (the value, and the same as aux)
+    jac, val = jax.jacfwd(both, argnums=(0, 1, 2), has_aux=True)(kvec, R, m)
+    return val, jac
+
+
+# compiled once for the two tests below
+LOSS_JAC = jax.jit(_loss_and_jac)
+
+
+def LOSS(*args):
+    return LOSS_JAC(*args)[0]
+
+
+def JAC(*args):
+    return LOSS_JAC(*args)[1]
+
+
 S_TILT = gq.State(
     x=jnp.zeros(3), v=jnp.asarray([0.2, 0.0, 0.0]), R=so3.exp(jnp.asarray([0.9, -0.4, 0.2])), omega=jnp.zeros(3)
 )
