@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _shared import HOVER, HOVER_DT, HOVER_T
 
 import geoquad_jax as gq
 from geoquad_jax import so3
@@ -258,12 +259,14 @@ def test_maneuver_control_dispatches_to_the_segment():
 def test_simulate_takes_a_maneuver_a_segment_or_a_command():
     from geoquad_jax._parallel import compile_count
 
-    cmd = gq.PositionCommand(xd=(0.2, -0.1, 0.3))
+    cmd = HOVER.segments[0].command  # the bare command of the suite's shared program (tests/_shared.py)
+    assert type(cmd) is gq.PositionCommand
     s0 = S_GEN
-    a = gq.simulate(s0, cmd, P, K, dt=1e-2, t_final=0.1)
+    kw = dict(dt=HOVER_DT, t_final=HOVER_T)
+    a = gq.simulate(s0, cmd, P, K, **kw)
     n = compile_count()
-    b = gq.simulate(s0, gq.Segment(0.0, cmd), P, K, dt=1e-2, t_final=0.1)
-    c = gq.simulate(s0, gq.Maneuver([gq.Segment(0.0, cmd, gq.PositionControl())]), P, K, dt=1e-2, t_final=0.1)
+    b = gq.simulate(s0, gq.Segment(0.0, cmd), P, K, **kw)
+    c = gq.simulate(s0, gq.Maneuver([gq.Segment(0.0, cmd, gq.PositionControl())]), P, K, **kw)
     assert compile_count() == n  # one structure, one executable
     for other in (b, c):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(other)):

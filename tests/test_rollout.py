@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _shared import HOVER, HOVER_DT, HOVER_STEPS
 
 import geoquad_jax as gq
 from geoquad_jax import so3
@@ -15,11 +16,10 @@ from geoquad_jax._parallel import compile_count
 
 P = gq.QuadParams.paper()
 K = gq.Gains.paper(P)
-HOVER = gq.maneuvers.hover((0.5, -0.5, -1.0))
 S_TILT = gq.State(
     x=jnp.zeros(3), v=jnp.asarray([0.2, 0.0, 0.0]), R=so3.exp(jnp.asarray([0.9, -0.4, 0.2])), omega=jnp.zeros(3)
 )
-DT, N = 5e-3, 200  # 1 s (as tests/test_simulate.py: the compiled simulate is shared in one session)
+DT, N = HOVER_DT, HOVER_STEPS  # 1 s: the compiled simulate is shared with other files (tests/_shared.py)
 
 
 def _leaves_close(a, b, rtol, atol=0.0):

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _shared import HOVER, HOVER_DT, HOVER_T
 
 import geoquad_jax as gq
 from geoquad_jax import so3
@@ -216,14 +217,12 @@ def test_position_mode_recovers_from_178_degrees():
 
 # ---- vmap and gradients --------------------------------------------------------------
 
-HOVER = gq.maneuvers.hover((0.5, -0.5, -1.0))
-
 
 def _loss(kvec, R, m, s0):
     k = gq.Gains(kx=kvec[0], kv=kvec[1], kR=kvec[2], kOmega=kvec[3])
     # Euler: forward-mode vs central differences does not depend on the integrator (the tuner's
     # tests do the same; RK4's gradient runs in the README and in the slow tier's remat test)
-    tr = gq.simulate(s0.replace(R=R), HOVER, P.replace(m=m), k, dt=5e-3, t_final=1.0, integrator="euler")
+    tr = gq.simulate(s0.replace(R=R), HOVER, P.replace(m=m), k, dt=HOVER_DT, t_final=HOVER_T, integrator="euler")
     return jnp.mean(jnp.sum(tr.ex**2, axis=1)) + jnp.mean(tr.Psi)
 
 
@@ -277,9 +276,9 @@ def test_grad_wrt_state_and_params_finite_from_near_pi():
 @pytest.mark.slow
 def test_simulate_inside_a_user_jit_matches_top_level():
     # compiler options apply only at top level; nested (constant or traced arguments) must work too
-    top = gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
-    const = jax.jit(lambda: gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0).state.x)()
-    traced = jax.jit(lambda s: gq.simulate(s, HOVER, P, K, dt=5e-3, t_final=1.0).state.x)(S_TILT)
+    top = gq.simulate(S_TILT, HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T)
+    const = jax.jit(lambda: gq.simulate(S_TILT, HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T).state.x)()
+    traced = jax.jit(lambda s: gq.simulate(s, HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T).state.x)(S_TILT)
     np.testing.assert_allclose(const, top.state.x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(traced, top.state.x, rtol=0, atol=1e-12)
 
@@ -302,7 +301,7 @@ def test_no_recompilation_when_states_gains_params_change():
     p1 = dataclasses.replace(P, m=5.0, J=P.J * 1.1)  # Python float: cast before the jit
     k1 = dataclasses.replace(K, kR=9.5, kOmega=jnp.asarray(3.0))
     n = compile_count()  # (after building the inputs: their eager ops compile too)
-    tr = gq.simulate(s1, HOVER, p1, k1, dt=5e-3, t_final=1.0)
+    tr = gq.simulate(s1, HOVER, p1, k1, dt=HOVER_DT, t_final=HOVER_T)
     assert compile_count() == n
     assert float(tr.state.x[0, 0]) == pytest.approx(1.0)
 
@@ -316,11 +315,11 @@ def test_vmap_over_states_gains_params_with_flags():
     s0 = gq.State(x=jnp.zeros((4, 3)), v=jnp.zeros((4, 3)), R=Rs, omega=jnp.zeros((4, 3)))
     kR = jnp.asarray([8.81, 6.0, 10.0, 8.81])
     ms = jnp.asarray([4.34, 3.5, 5.0, -1.0])
-    sim = lambda s, kr, m: gq.simulate(s, HOVER, P.replace(m=m), K.replace(kR=kr), dt=5e-3, t_final=1.0)  # noqa: E731
+    sim = lambda s, kr, m: gq.simulate(s, HOVER, P.replace(m=m), K.replace(kR=kr), dt=HOVER_DT, t_final=HOVER_T)  # noqa: E731
     trb = jax.vmap(sim)(s0, kR, ms)
     assert trb.state.x.shape == (4, 201, 3)
     one = lambda a: a[0]  # noqa: E731
-    tr0 = gq.simulate(jax.tree_util.tree_map(one, s0), HOVER, P, K, dt=5e-3, t_final=1.0)
+    tr0 = gq.simulate(jax.tree_util.tree_map(one, s0), HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T)
     np.testing.assert_allclose(trb.state.x[0], tr0.state.x, atol=1e-12)
     assert np.all(np.isfinite(np.asarray(trb.state.x[:3])))
     assert [int(f) & (gq.FLAG_BAD_PARAMS | gq.FLAG_BAD_INITIAL_R) for f in trb.flags[:3, -1]] == [0, 0, 0]
@@ -331,8 +330,8 @@ def test_float32_runs_and_matches_float64():
     p32 = gq.QuadParams.paper(jnp.float32)
     k32 = gq.Gains.paper(p32, dtype=jnp.float32)
     s32 = S_TILT.astype(jnp.float32)
-    tr32 = gq.simulate(s32, HOVER, p32, k32, dt=5e-3, t_final=1.0)
-    tr64 = gq.simulate(S_TILT, HOVER, P, K, dt=5e-3, t_final=1.0)
+    tr32 = gq.simulate(s32, HOVER, p32, k32, dt=HOVER_DT, t_final=HOVER_T)
+    tr64 = gq.simulate(S_TILT, HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T)
     assert tr32.state.x.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(tr32.state.x), np.asarray(tr64.state.x), atol=1e-4)
 

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _shared import HOVER, HOVER_DT, HOVER_STEPS, HOVER_T
 from jax import lax
 
 import geoquad_jax as gq
@@ -388,9 +389,10 @@ def test_maneuver_command_line_records_every_option():
 
 @pytest.fixture(scope="module")
 def blown_up():
-    """A hover recovery from 1 rad at dt = 0.5 s: RK4 is unstable there (6 steps)."""
-    s0 = gq.State.hover(R=gq.so3.exp(jnp.array([1.0, 0.0, 0.0])))
-    return gq.simulate(s0, gq.maneuvers.hover(), P, K, dt=0.5, t_final=3.0)
+    """A hover recovery from 1 rad spinning at 1000 rad/s, at dt = 5 ms: RK4 is unstable there
+    (|Omega| dt = 5; the suite's shared program, tests/_shared.py; dt = 0.5 s: the CLI's slow test)."""
+    s0 = gq.State.hover(R=gq.so3.exp(jnp.array([1.0, 0.0, 0.0]))).replace(omega=jnp.asarray([1e3, 0.0, 0.0]))
+    return gq.simulate(s0, HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T)
 
 
 def test_blown_up_run_is_reported(blown_up):
@@ -398,7 +400,7 @@ def test_blown_up_run_is_reported(blown_up):
     assert probs and any("SO(3)" in p or "non-finite" in p for p in probs)
     fl = int(blown_up.flags[-1])
     assert fl & (gq.FLAG_NONFINITE | gq.FLAG_R_NOT_ROTATION)
-    ok = gq.simulate(gq.State.hover(), gq.maneuvers.hover(), P, K, dt=0.5, t_final=3.0)
+    ok = gq.simulate(gq.State.hover(), HOVER, P, K, dt=HOVER_DT, t_final=HOVER_T)
     assert ok.problems() == []
 
 
@@ -446,7 +448,7 @@ def test_output_size_estimate_is_exact(blown_up):
     from geoquad_jax import _validate
 
     got = sum(np.asarray(a).nbytes for a in jax.tree_util.tree_leaves(blown_up))
-    assert _validate.trajectory_bytes(7, 1, jnp.float64) == got
+    assert _validate.trajectory_bytes(HOVER_STEPS + 1, 1, jnp.float64) == got
 
 
 def test_controller_options_checked_at_construction():
