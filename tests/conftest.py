@@ -62,15 +62,17 @@ def pytest_configure(config):
 #: Files not named here follow in their usual order.
 HEAVY_FIRST = (
     "test_simulate.py",
-    "test_decide.py",
     "test_soa.py",
-    "test_basin.py",
     "test_fuzz.py",
+    "test_decide.py",
+    "test_basin.py",
     "test_controllers.py",
-    "test_rollout.py",
+    "test_sweep.py",
     "test_fingerprint.py",
     "test_plant.py",
+    "test_wrong_answers.py",
     "test_batch.py",
+    "test_rollout.py",
 )
 
 
