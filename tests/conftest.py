@@ -28,6 +28,7 @@ if os.environ.get("GEOQUAD_TEST_XLA_O0", "").strip().lower() != "off":
     os.environ["XLA_FLAGS"] = _flags
 
 import jax  # noqa: E402  (after XLA_FLAGS: the CPU backend reads them when it starts)
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -84,3 +85,17 @@ def pytest_collection_modifyitems(session, config, items):
 def pytest_unconfigure(config):
     if getattr(config, "_geoquad_cache_owner", False):
         shutil.rmtree(os.environ.get(_ENV, ""), ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def users_fusion_emitters():
+    """The module's programs compile with XLA:CPU's default fusion emitters, as users' do
+    (``_parallel.COMPILER_OPTIONS``), not the suite's older ones (SUITE_XLA_FLAGS): for
+    bit-for-bit claims between two different programs (a sweep cell and its study, a study
+    with lanes and its full-horizon run), which hold for the code users get; the older
+    emitters can round the same expression differently in two programs."""
+    from geoquad_jax import _parallel
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_parallel, "COMPILER_OPTIONS", {**_parallel.COMPILER_OPTIONS, "xla_cpu_use_fusion_emitters": True})
+        yield

@@ -15,6 +15,8 @@ STUDY = dict(mode="attitude", n_samples=48, t_final=3.0, dt=5e-3, omega_max=4.0,
 LANES = 8  # < the samples of a chunk: lanes refill
 CHUNK = 24
 FINAL = ("final_psi", "final_eomega", "final_ex", "final_ev", "final_omega")
+# bit for bit between two programs: under the compiler options users get (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("users_fusion_emitters")
 
 
 def _equal(a, b):

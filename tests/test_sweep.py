@@ -22,16 +22,10 @@ BASE = dict(mode="attitude", n_samples=N, t_final=4.0, dt=1e-2, integrator="eule
 FIELDS = ("cls", "last_bad", "t_conv", "theta0", "axis0", "omega0", "psi0", "eomega0", "final_psi", "max_eomega")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _users_fusion_emitters():
-    """The cells' bitwise identity with run_study holds for the code XLA:CPU generates by
-    default; the suite's older loop emitters (tests/conftest.py) differ in the last bit between
-    the sweep's per-cell and the study's shared params.  This file's programs use the default."""
-    from geoquad_jax import _parallel
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(_parallel, "COMPILER_OPTIONS", {**_parallel.COMPILER_OPTIONS, "xla_cpu_use_fusion_emitters": True})
-        yield
+# the cells' bitwise identity with run_study holds for the code XLA:CPU generates by default; the
+# suite's older loop emitters (tests/conftest.py) differ in the last bit between the sweep's
+# per-cell and the study's shared params
+pytestmark = pytest.mark.usefixtures("users_fusion_emitters")
 
 
 @pytest.fixture(scope="module")
