@@ -182,21 +182,29 @@ def validate_params_batch(p: QuadParams):
             raise ValueError(f"params of vehicle {i}: {what} ({int(bad.sum())} of {B} vehicles)")
 
 
+def _tiny(a):
+    """The smallest positive normal number of ``a``'s floating dtype (float64 for an integer
+    one).  A gain must be at least this: a subnormal gain is flushed to 0 where the compiled code
+    flushes denormals (XLA on GPUs; some XLA:CPU emitters), so "> 0" would depend on the backend."""
+    dt = jnp.result_type(a)
+    return float(np.finfo(dt if np.issubdtype(np.dtype(dt), np.floating) else np.float64).tiny)
+
+
 def validate_gains_batch(k: Gains):
     """Every vehicle of batched (batch last) gains: finite and > 0; raises naming the first bad one."""
     for fld in ("kx", "kv", "kR", "kOmega"):
         a = getattr(k, fld)
         if not _concrete(a):
             continue
-        v = np.asarray(a, np.float64)
-        bad = (
-            ~np.all(np.isfinite(v) & (v > 0), axis=tuple(range(v.ndim - 1)))
-            if v.ndim > 1
-            else ~(np.isfinite(v) & (v > 0))
-        )
+        v = np.asarray(a)
+        ok = np.isfinite(v) & (v >= _tiny(v))
+        bad = ~np.all(ok, axis=tuple(range(v.ndim - 1))) if v.ndim > 1 else ~ok
         if bad.any():
             i = int(np.argmax(bad))
-            raise ValueError(f"gains.{fld} of vehicle {i} must be finite and > 0 ({int(bad.sum())} vehicles bad)")
+            raise ValueError(
+                f"gains.{fld} of vehicle {i} must be finite and > 0 (a normal number, >= {_tiny(v):.4g}) "
+                f"({int(bad.sum())} vehicles bad)"
+            )
 
 
 def validate_params(p: QuadParams):
@@ -303,8 +311,8 @@ def validate_gains(k: Gains):
             raise TypeError(f"gains.{fld} must be real, got {jnp.result_type(a)}")
         if _concrete(a):
             v = np.asarray(a)
-            if not np.all(np.isfinite(v)) or np.any(v <= 0):
-                raise ValueError(f"gains.{fld} must be finite and > 0, got {v}")
+            if not np.all(np.isfinite(v)) or np.any(v < _tiny(v)):
+                raise ValueError(f"gains.{fld} must be finite and > 0 (a normal number, >= {_tiny(v):.4g}), got {v}")
 
 
 _REAL = "a real number (int, float or a numpy scalar)"
@@ -423,7 +431,7 @@ def input_flags(s: State, p: QuadParams, k: Gains | None = None):
     if k is not None:
         okk = jnp.asarray(True)
         for a in (k.kx, k.kv, k.kR, k.kOmega):
-            okk = okk & jnp.all(jnp.isfinite(a) & (a > 0))
+            okk = okk & jnp.all(jnp.isfinite(a) & (a >= _tiny(a)))
         fl = fl | jnp.where(okk, 0, FLAG_BAD_GAINS)
     return fl.astype(jnp.int32)
 

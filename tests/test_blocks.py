@@ -12,13 +12,16 @@ import numpy as np
 import pytest
 
 import geoquad_jax as gq
-from geoquad_jax import so3
-from geoquad_jax._parallel import COMPILER_OPTIONS
+from geoquad_jax import _parallel, so3
 from geoquad_jax._rollout import MAX_CHECK_EVERY, _single_pieces, check_block, trajectory_summary
 
 P32 = gq.QuadParams.paper(jnp.float32)
 K32 = gq.Gains.paper(P32, dtype=jnp.float32)
 DT, N = 0.02, 40
+# bit for bit between the per-step and the block programs: under the compiler options users get
+# (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("users_fusion_emitters")
+
 HOVER = gq.maneuvers.hover((0.5, -0.5, -1.0))
 
 
@@ -88,7 +91,7 @@ def _run(check_every, save_every=1):
             integrator="euler",
             batch=gq.Batch(layout="vmap", maneuver=True),
         ),
-        compiler_options=COMPILER_OPTIONS,
+        compiler_options=_parallel.COMPILER_OPTIONS,
     )
     mx, (n, states, modes, segs, outs) = f(_states(jnp.float32))
     return np.asarray(mx), np.asarray(n), states, outs
@@ -276,7 +279,8 @@ def test_basin_study_blocks_equal_per_step_checks():
 
     def run(ce):
         f = jax.jit(
-            lambda s: gq.rollout(cfg.command, s, p, k, summ, check_every=ce, **kw), compiler_options=COMPILER_OPTIONS
+            lambda s: gq.rollout(cfg.command, s, p, k, summ, check_every=ce, **kw),
+            compiler_options=_parallel.COMPILER_OPTIONS,
         )
         return f(s0)
 

@@ -866,7 +866,7 @@ EXTREMES = (
     ("kx", 1e300),
     ("kv", 1e-300),
     ("kR", 1e300),
-    ("kOmega", 5e-324),
+    ("kOmega", 2.3e-308),  # just above the smallest normal float64 (a subnormal gain is refused)
     ("m", 1e-300),
     ("m", 1e300),
     ("g", 1e300),

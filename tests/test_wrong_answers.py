@@ -566,3 +566,30 @@ def test_falsify_region_the_dtype_cannot_hold():
     with pytest.raises(ValueError, match="omega_max"):
         FalsifyConfig(mode="attitude", region=Region("box", omega_max=1e300), dtype="float32")
     FalsifyConfig(mode="attitude", region=Region("box", omega_max=1e300), dtype="float64")  # representable
+
+
+def test_subnormal_gains_are_refused_at_the_boundary_and_flagged_when_traced():
+    """A subnormal gain is 0 where compiled code flushes denormals (XLA on GPUs, XLA:CPU's older
+    emitters), so the boundary asks for a normal number, and the traced flag agrees."""
+    import jax.numpy as jnp
+
+    from geoquad_jax import FLAG_BAD_GAINS, Gains, QuadParams, State
+    from geoquad_jax._validate import input_flags, validate_gains, validate_gains_batch
+
+    p = QuadParams.paper(np.float64)
+    good = Gains.paper(p, dtype=np.float64)
+    sub = good.replace(kOmega=np.full(3, 5e-324))
+    with pytest.raises(ValueError, match="normal number"):
+        validate_gains(sub)
+    batch = Gains(
+        *(
+            np.stack([np.asarray(getattr(g, f), np.float64) * np.ones(3) for g in (good, sub)], -1)
+            for f in ("kx", "kv", "kR", "kOmega")
+        )
+    )
+    with pytest.raises(ValueError, match="vehicle 1 .*normal number"):
+        validate_gains_batch(batch)
+    validate_gains(good.replace(kOmega=np.full(3, 2.3e-308)))  # the smallest normals are gains
+    s = State(x=jnp.zeros(3), v=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3))
+    assert int(input_flags(s, p, sub)) & FLAG_BAD_GAINS
+    assert not int(input_flags(s, p, good)) & FLAG_BAD_GAINS
