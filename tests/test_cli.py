@@ -50,6 +50,7 @@ def no_compute(monkeypatch):
     import geoquad_jax.basin as basin
     import geoquad_jax.basin._cli as basin_cli
     import geoquad_jax.certificates as C
+    import geoquad_tuning.basin_task  # noqa: F401  (imported before the guards: it binds BasinConfig)
 
     monkeypatch.setattr(gq.QuadParams, "paper", guard("QuadParams.paper"))
     monkeypatch.setattr(gq, "simulate", guard("simulate"))

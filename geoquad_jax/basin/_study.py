@@ -820,7 +820,7 @@ def make_chunk_fn(
 
 #: lanes of the refilling rollout per sample of a block (1 / LANE_DIVISOR), and the least number
 #: of lanes: narrower blocks step at a lower rate per vehicle (benchmarks/chunk_size.json), so
-#: lanes stay at least 512 wide (benchmarks/lanes.json measured the choice)
+#: lanes stay at least 512 wide (benchmarks/lanes.json: 512 lanes on blocks of 2048 beat 2048 on 8192)
 LANE_DIVISOR = 4
 MIN_LANES = 512
 
