@@ -231,3 +231,42 @@ def interleaved(fns: dict, repeats=5, quiet=True):
         n: {"median_s": statistics.median(v["times"]), "min_s": min(v["times"]), "foreign_max": max(v["foreign"])}
         for n, v in out.items()
     }
+
+
+def run_rows(module: str, opt: dict, res: dict, key: str, out: str | None, show) -> int:
+    """Run ``python -m MODULE --_child JSON(opt)`` with 2 host devices (the repository on its
+    path) and collect the JSON lines it prints into ``res[key]``, calling ``show(row)`` on each
+    and writing ``res`` to ``out`` atomically after every row (an interrupted run keeps its
+    rows) and at the end, with ``machine_after``.  Returns the child's success (0 / 1)."""
+    import json
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+
+    def write():
+        if out:
+            with open(out + ".tmp", "w") as f:
+                json.dump(res, f, indent=1)
+                f.write("\n")
+            os.replace(out + ".tmp", out)
+
+    res.setdefault(key, [])
+    p = subprocess.Popen(
+        [sys.executable, "-m", module, "--_child", json.dumps(opt)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=root,
+    )
+    for line in p.stdout:
+        if line.startswith("{"):
+            row = json.loads(line)
+            res[key].append(row)
+            show(row)
+            write()
+    if p.wait() != 0:
+        return 1
+    res["machine_after"] = machine_info()
+    write()
+    return 0

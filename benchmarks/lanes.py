@@ -1,15 +1,16 @@
 """What early decisions with lanes that refill save (issue 16): ``run_study`` (position mode,
 the paper's vehicle and gains, float32, RK4, dt = 1e-3, x(0) in a 1 m ball) with
 ``--full-horizon`` against early decisions, at several chunk / lane settings and horizons, in
-one process with 2 host devices, compile excluded, one run each (a run is long), in the
-order given.  Each row: the run wall, the effective rate (samples x horizon steps / wall), the
+one process with 2 host devices, compile and a one-chunk warm-up excluded, one run each (a run
+is long), in the order given.  Each row: the run wall, the effective rate (samples x horizon steps / wall), the
 fraction of vehicle-steps the samples needed (``steps_run``) and whether the classes and
 convergence times equal the full-horizon run of the same horizon (mismatches).
 
-    python -m benchmarks.lanes [--samples 65536] [--rows full:5:4096,early:5:4096,early:5:16384:8192:1024,early:20:16384:8192:1024]
+    python -m benchmarks.lanes [--samples 65536] [--rows full:5:default,early:5:default,early:5:4096,early:20:default]
                                [--out benchmarks/lanes.json]
 
-A row is ``policy:t_final:chunk[:micro_batch[:lanes]]``.  The result (JSON, with the CPU
+A row is ``policy:t_final:chunk[:micro_batch[:lanes]]`` (chunk ``default``: run_study's default,
+``basin.default_chunk_size``).  The result (JSON, with the CPU
 model, its vector width and the load average before and after) is printed and written to --out
 after every row (atomically), so an interrupted run keeps its rows."""
 
@@ -18,15 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 
-from ._common import machine_info
+from ._common import machine_info, run_rows
 
 
 def _row(spec: str) -> dict:
     parts = spec.split(":")
-    r = {"policy": parts[0], "t_final": float(parts[1]), "chunk": int(parts[2])}
+    r = {"policy": parts[0], "t_final": float(parts[1]), "chunk": None if parts[2] == "default" else int(parts[2])}
     r["micro_batch"] = int(parts[3]) if len(parts) > 3 else None
     r["lanes"] = int(parts[4]) if len(parts) > 4 else None
     if r["policy"] not in ("full", "early"):
@@ -35,6 +35,7 @@ def _row(spec: str) -> dict:
 
 
 def _child(opt):
+    import dataclasses
     import time
 
     import jax
@@ -54,11 +55,15 @@ def _child(opt):
             early_decisions=r["policy"] == "early",
         )
         kw = dict(chunk_size=r["chunk"], micro_batch=r["micro_batch"], lanes=r["lanes"], progress=False)
+        # warm-up: one chunk with the row's program (the first run of a program in a process ran
+        # up to 1.6x slower than the next, beyond its compile: not the row's figure)
+        chunk = basin.default_chunk_size(cfg) if r["chunk"] is None else r["chunk"]
+        warm = basin.run_study(dataclasses.replace(cfg, n_samples=min(chunk, cfg.n_samples)), None, **kw)
         t0 = time.perf_counter()
         res = basin.run_study(cfg, None, **kw)
         wall = time.perf_counter() - t0
         d = res.data
-        row = dict(r, wall_s=wall, run_s=res.timing["run_s"], compile_s=res.timing["compile_s"])
+        row = dict(r, wall_s=wall, run_s=res.timing["run_s"], compile_s=warm.timing["compile_s"], chunk_used=chunk)
         row["effective_rate"] = opt["n"] * cfg.n_steps / res.timing["run_s"]
         row["steps_fraction"] = float(np.sum(d["steps_run"], dtype=np.float64) / (opt["n"] * cfg.n_steps))
         row["decided_early"] = int(np.sum(d["decided_step"] >= 0))
@@ -78,7 +83,7 @@ def _child(opt):
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.lanes", description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=65536)
-    ap.add_argument("--rows", default="full:5:4096,early:5:4096,early:5:16384:8192:1024,early:20:16384:8192:1024")
+    ap.add_argument("--rows", default="full:5:default,early:5:default,early:5:4096,early:20:default")
     ap.add_argument("--out", default=None)
     ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -86,43 +91,20 @@ def main(argv=None):
         _child(json.loads(a._child))
         return 0
     opt = {"n": a.samples, "rows": [_row(s) for s in a.rows.split(",")]}
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     res = {"command": "python -m benchmarks.lanes " + " ".join(argv if argv is not None else sys.argv[1:])}
     res["machine_before"] = machine_info()  # CPU model, avx512f, load average
-    res["n"], res["rows"] = a.samples, []
-    p = subprocess.Popen(
-        [sys.executable, "-m", "benchmarks.lanes", "--_child", json.dumps(opt)],
-        stdout=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=root,
-    )
-    for line in p.stdout:
-        if not line.startswith("{"):
-            continue
-        row = json.loads(line)
-        res["rows"].append(row)
+    res["n"] = a.samples
+
+    def show(row):
         print(
-            f"{row['policy']:>5} t_final {row['t_final']:g} s chunk {row['chunk']} micro {row['micro_batch']} "
+            f"{row['policy']:>5} t_final {row['t_final']:g} s chunk {row['chunk_used']} micro {row['micro_batch']} "
             f"lanes {row['lanes']}: run {row['run_s']:.1f} s, effective {row['effective_rate']:.3g} vehicle-steps/s, "
             f"steps {row['steps_fraction']:.3f}, mismatches {row.get('mismatches_cls', '-')}/"
             f"{row.get('mismatches_t_conv', '-')}",
             flush=True,
         )
-        if a.out:  # after every row, atomically
-            with open(a.out + ".tmp", "w") as f:
-                json.dump(res, f, indent=1)
-            os.replace(a.out + ".tmp", a.out)
-    if p.wait() != 0:
-        return 1
-    res["machine_after"] = machine_info()
-    if a.out:
-        with open(a.out + ".tmp", "w") as f:
-            json.dump(res, f, indent=1)
-        os.replace(a.out + ".tmp", a.out)
-    return 0
+
+    return run_rows("benchmarks.lanes", opt, res, "rows", a.out, show)
 
 
 if __name__ == "__main__":

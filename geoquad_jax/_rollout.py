@@ -369,6 +369,7 @@ def rollout_lanes(
     decide_args: tuple = (),
     check_every: int | str | None = None,
     time_invariant: bool = False,
+    valid=None,
 ):
     """The rollouts of C samples (``s0`` with the batch C LAST, as :func:`rollout` batched)
     on ``lanes`` lanes that refill: a lane whose sample is done takes the next sample of
@@ -395,6 +396,11 @@ def rollout_lanes(
     time (a constant command); the step is then given one common step index for all lanes
     (its result does not depend on it) and only the summary sees each lane's own, which
     keeps the step's program that of :func:`rollout` (a per-lane time made it ~20 % slower).
+
+    ``valid``: None (every sample is run), or a boolean (C,) mask: the samples where it is
+    False (a caller's padding) are never run and take no lane; their slots of the result hold
+    zeros, ``decided_step`` -1 and ``steps_run`` 0.  The lanes take the valid samples in
+    order.
     """
     if summary.record is not None:
         raise ValueError("rollout_lanes: a summary with records (save_every) cannot refill lanes")
@@ -431,9 +437,16 @@ def rollout_lanes(
     fl0 = vflags0(s0, params, gains).astype(jnp.int32)
     ss0 = vinit(s0)
     take = lambda t, i: jax.tree_util.tree_map(lambda a: jnp.take(a, i, axis=-1), t)  # noqa: E731
+    if valid is None:  # the queue: positions 0 .. n_run - 1 of the C, in order
+        n_run, slot = C, lambda q: q
+    else:  # the valid samples first (in order); the rest are never taken
+        valid = jnp.asarray(valid, bool)
+        order = jnp.argsort(~valid, stable=True).astype(jnp.int32)
+        n_run = jnp.sum(valid, dtype=jnp.int32)
+        slot = lambda q: jnp.take(order, jnp.minimum(q, C - 1))  # noqa: E731
 
-    def load(ids, fresh, lane):  # lanes where `fresh` take sample ids (C: idle, held)
-        g = jnp.minimum(ids, C - 1)
+    def load(ids, fresh, lane):  # lanes where `fresh` take queue positions ids (>= n_run: idle, held)
+        g = slot(jnp.minimum(ids, C - 1))
         new = (
             take(s0, g),
             take(fl0, g),
@@ -452,16 +465,17 @@ def rollout_lanes(
             n = jnp.where(fresh, 0, n)
         return s, fl, ss, p, k, n
 
-    s, fl, ss, p, k, n = load(jnp.arange(L, dtype=jnp.int32), None, None)
-    hold = (fl & FLAG_NONFINITE) != 0
+    sid = jnp.arange(L, dtype=jnp.int32)
+    s, fl, ss, p, k, n = load(sid, None, None)
+    sid = jnp.where(sid < n_run, sid, C)  # lanes without a sample (fewer valid samples than lanes)
+    hold = ((fl & FLAG_NONFINITE) != 0) | (sid >= C)
     res_shape = jax.eval_shape(lambda: vfinish(ss, vfinal(s, fl, maneuver, p, k), None))
     buf = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape[:-1] + (C,), a.dtype), res_shape)
     # the carry holds the per-lane params / gains only where they are per sample (shared ones
     # stay closed over, as in rollout)
     pk = (p if pb else None, k if kb else None)
-    sid = jnp.arange(L, dtype=jnp.int32)
     bufs = (buf, jnp.full((C,), -1, jnp.int32), jnp.zeros((C,), jnp.int32))
-    carry = ((s, fl, ss, hold), pk, n, sid, jnp.asarray(L, jnp.int32), bufs)
+    carry = ((s, fl, ss, hold), pk, n, sid, jnp.minimum(jnp.asarray(L, jnp.int32), n_run), bufs)
 
     def cond(c):
         return jnp.any(c[3] < C)
@@ -483,11 +497,12 @@ def rollout_lanes(
         early = early & ~finished & ~terminal
         done = active & (finished | terminal | early)
         res = vfinish(ss, vfinal(s, fl, maneuver, p, k), None)
-        at = jnp.where(done, sid, C)  # C: out of bounds, dropped
+        at = jnp.where(done, slot(sid), C)  # C: out of bounds, dropped
         buf = jax.tree_util.tree_map(lambda b, r: b.at[..., at].set(r, mode="drop"), buf, res)
         dstep = dstep.at[at].set(jnp.where(early, n, -1), mode="drop")
         srun = srun.at[at].set(n, mode="drop")
-        new = jnp.minimum(jnp.where(done, nxt + jnp.cumsum(done, dtype=jnp.int32) - 1, sid), C)
+        new = jnp.where(done, nxt + jnp.cumsum(done, dtype=jnp.int32) - 1, sid)
+        new = jnp.where(new < n_run, new, C)
         nxt = nxt + jnp.sum(done, dtype=jnp.int32)
         s, fl, ss, p, k, n = load(new, done, (s, fl, ss, p, k, n))
         hold = jnp.where(done, (fl & FLAG_NONFINITE) != 0, hold) | (new >= C)

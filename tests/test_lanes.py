@@ -13,7 +13,7 @@ from geoquad_jax.basin._study import early_rule
 # attitude mode, small initial rates: most samples are decided well before t_final
 STUDY = dict(mode="attitude", n_samples=48, t_final=3.0, dt=5e-3, omega_max=4.0, seed=3)
 LANES = 8  # < the samples of a chunk: lanes refill
-CHUNK = 24
+CHUNK = 20  # 48 = 2 x 20 + 8: the last chunk is padded (on 2 devices, one share all padding)
 FINAL = ("final_psi", "final_eomega", "final_ex", "final_ev", "final_omega")
 # bit for bit between two programs: under the compiler options users get (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("users_fusion_emitters")
@@ -122,3 +122,28 @@ def test_summary_reports_the_decisions(runs):
     table = early.summary_table()
     assert "early decisions on:" in table and f"{100 * frac:.1f} %" in table
     assert "early decisions off" in full.summary_table()
+
+
+def test_padding_takes_no_lane(runs):
+    """The runner pads the last chunk with index -1: a lane never runs it (steps_run 0,
+    decided_step -1), and the valid samples' results are the study's."""
+    from geoquad_jax.basin import compile_chunk
+
+    _, early_cfg, _, early, _ = runs
+    run, padded = compile_chunk(early_cfg, CHUNK, lanes=LANES)  # the study's program (cached)
+    idx = np.full(padded, -1, np.int64)
+    idx[:8] = np.arange(40, 48)
+    res = run(idx)
+    assert np.all(res["steps_run"][8:] == 0) and np.all(res["decided_step"][8:] == -1)
+    for name in ("decided_step", "steps_run", "last_bad", "max_psi", "final_psi", "flags"):
+        assert _equal(res[name][:8], early.data[name][40:48]), name
+
+
+def test_default_chunk_size(runs):
+    from geoquad_jax.basin import DEFAULT_CHUNK, EARLY_CHUNK, default_chunk_size
+
+    full_cfg, early_cfg, _, early, out = runs
+    assert default_chunk_size(early_cfg) == EARLY_CHUNK and default_chunk_size(full_cfg) == DEFAULT_CHUNK
+    assert default_chunk_size(early_cfg, out, resume=True) == CHUNK  # a resume takes the folder's
+    again = run_study(early_cfg, out, progress=False, resume=True, lanes=LANES)  # all chunks intact
+    assert again.timing["chunks"] == 0 and _equal(again.data["t_conv"], early.data["t_conv"])

@@ -76,6 +76,7 @@ def add_study_options(p, what: str = "study"):
     from .._integrators import INTEGRATORS
     from .._parallel import DEFAULT_CHUNK
     from ..cli import add_format, nonneg_float, nonneg_int, open_unit, positive_float, positive_int
+    from ._runner import EARLY_CHUNK
 
     p.add_argument("--mode", choices=("attitude", "position", "velocity"), default="attitude")
     p.add_argument("--samples", type=positive_int, default=2048, help="number of initial conditions (default 2048)")
@@ -87,8 +88,9 @@ def add_study_options(p, what: str = "study"):
     p.add_argument(
         "--chunk-size",
         type=positive_int,
-        default=DEFAULT_CHUNK,
-        help=f"samples per compiled call (default {DEFAULT_CHUNK}, the library's; benchmarks/chunk_size.py)",
+        default=None,
+        help=f"samples per compiled call (default: with --resume the folder's; else {EARLY_CHUNK} with early "
+        f"decisions, {DEFAULT_CHUNK} with --full-horizon and in sweeps; benchmarks/chunk_size.py, docs/basins.md)",
     )
     ex = p.add_mutually_exclusive_group()
     ex.add_argument("--resume", action="store_true", help=f"continue the {what} in --out (skips finished chunks)")

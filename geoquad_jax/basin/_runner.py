@@ -66,11 +66,18 @@ __all__ = [
     "sample_trajectories",
     "DEFAULT_CHUNK",
     "DEFAULT_MICRO",
+    "EARLY_CHUNK",
+    "default_chunk_size",
 ]
 
 DEFAULT_MICRO = (
     4096  # samples per time scan on one device (larger blocks ran faster up to the share; benchmarks/NOTES.md 6c)
 )
+#: samples per compiled call of a study with early decisions (lanes that refill): a block of
+#: lanes ends when its last lane is done, so each lane should serve many samples; with 2 devices
+#: a chunk of 16384 gives each device one block of 8192 samples on 512 lanes (docs/basins.md,
+#: "Lanes that refill"; 4096 left 20-25 % of the lanes' steps idle)
+EARLY_CHUNK = 16384
 MANIFEST_VERSION = _store.MANIFEST_VERSION
 
 # ------------------------------------------------------------------------------------------
@@ -104,13 +111,20 @@ def compile_chunk(
     The chunk goes through ``geoquad_jax._parallel.run_batched`` (the library's one chunking
     and multi-device policy): split evenly over ``devices`` (default: all local devices), on
     each device a ``lax.map`` over blocks of ``micro_batch`` samples (default: at most 4096 on
-    a CPU, the whole per-device share elsewhere), each block the study's rollout batched
+    a CPU, the whole per-device share elsewhere and with early decisions), each block the
+    study's rollout batched
     struct-of-arrays (:func:`geoquad_jax.basin.make_chunk_fn`).  ``padded`` = ``chunk_size``
     (padding is the runner's business).
     """
     p, k = _study.cast_params(config)
     if lanes is not None and (isinstance(lanes, bool) or not isinstance(lanes, (int, np.integer)) or lanes <= 0):
         raise ValueError(f"lanes must be a positive integer or None, got {lanes!r}")
+    if micro_batch is None and _study.early_rule(config)[0] is not None:
+        # lanes that refill: their working set is the lanes, not the block, so one block per
+        # device share (the longer a lane's queue, the shorter the idle tail)
+        from .._parallel import resolve_devices
+
+        micro_batch = -(-int(chunk_size) // len(resolve_devices(devices)))
     fn = _study.make_chunk_fn(config, lanes=None if lanes is None else int(lanes))
     # the program depends on neither N nor the values of params and gains (its arguments: new
     # gains reuse it, as a sweep's cells do)
@@ -146,10 +160,25 @@ def compile_program(fn, key, shared: tuple, dtype: str, chunk_size: int, devices
     return run, chunk_size
 
 
+def default_chunk_size(config, out: str | None = None, resume: bool = False) -> int:
+    """The chunk size :func:`run_study` takes when given none: when resuming a study in ``out``,
+    the folder's (its manifest's); else :data:`EARLY_CHUNK` for a study that decides early
+    (lanes that refill) and :data:`DEFAULT_CHUNK` otherwise (a full-horizon study, a sweep)."""
+    if resume and out is not None and os.path.isdir(out):
+        existing = _store.read_manifests(out)
+        if existing:
+            return int(existing[0][1]["chunk_size"])
+    if isinstance(config, BasinConfig) and _study.early_rule(config)[0] is not None:
+        return EARLY_CHUNK
+    return DEFAULT_CHUNK
+
+
 def _run_chunk(config, run, padded, c, chunk_size):
     start = c * chunk_size
     stop = min(config.n_samples, start + chunk_size)
     idx = np.arange(start, start + padded, dtype=np.int64)
+    if isinstance(config, BasinConfig):  # padding beyond the study's last sample: -1, never run
+        idx[stop - start :] = -1  # by lanes that refill (make_chunk_fn), never stored
     res = run(idx)
     res = {k: np.asarray(v)[: stop - start] for k, v in jax.device_get(res).items()}
     res["index"] = res["index"].astype(np.int64)
@@ -311,7 +340,7 @@ def run_study(
     *,
     resume: bool = False,
     overwrite: bool = False,
-    chunk_size: int = DEFAULT_CHUNK,
+    chunk_size: int | None = None,
     progress: bool = True,
     devices=None,
     process_index: int | None = None,
@@ -336,7 +365,9 @@ def run_study(
         and removed).  Without ``resume`` (or ``overwrite``) a folder that already holds a
         study is refused.
       overwrite: delete an existing study in ``out`` first.
-      chunk_size: samples per compiled call (results do not depend on it).
+      chunk_size: samples per compiled call (results do not depend on it; chunk files do).
+        None (default): :func:`default_chunk_size` (on resume the folder's; else 16384 with
+        early decisions, 4096 without).
       progress: show a tqdm bar (samples, rate, ETA).
       devices: local devices to shard each chunk over (default: all local devices).
       process_index, process_count: this process's share (chunks ``i % count == index``);
@@ -371,6 +402,8 @@ def run_study(
     if not isinstance(config, (BasinConfig, SweepConfig)):
         raise TypeError(f"config must be a BasinConfig (or a basin.SweepConfig), got {type(config).__name__}")
     _check_folder(out, "run_study")
+    if chunk_size is None:
+        chunk_size = default_chunk_size(config, out, resume)
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size <= 0:
         raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     chunk_size = int(min(chunk_size, config.n_samples))

@@ -778,6 +778,10 @@ def make_chunk_fn(
 
     def fn(indices, p, k):
         sidx = indices
+        valid = None
+        if cell_size is None:  # a negative index: the runner's padding (sampled as 0, never stored)
+            valid = indices >= 0
+            sidx = jnp.maximum(indices, 0)
         if cell_size is not None:
             n_cells = jax.tree_util.tree_leaves(p if pb else k)[0].shape[-1] if (pb or kb) else None
             cell = indices // cell_size
@@ -788,7 +792,7 @@ def make_chunk_fn(
             p, k = (take(p) if pb else p), (take(k) if kb else k)
         ic = sample(sidx)
         if has_plant:
-            p = plants(p, indices)
+            p = plants(p, sidx)
         out0 = control0(ic.state, p, k)
         decided = steps_run = None
         if rule is None:
@@ -807,6 +811,7 @@ def make_chunk_fn(
                 decide=rule.converged,
                 decide_args=(rule.constants(p, k),),
                 time_invariant=True,  # the rule needs a constant command
+                valid=valid,  # padding takes no lane
                 **_rollout_kw(config),
             )
         nrm = lambda a: jnp.sqrt(jnp.sum(a * a, axis=0))  # noqa: E731  (components first, batch last)
@@ -819,9 +824,10 @@ def make_chunk_fn(
 
 
 #: lanes of the refilling rollout per sample of a block (1 / LANE_DIVISOR), and the least number
-#: of lanes: narrower blocks step at a lower rate per vehicle (benchmarks/chunk_size.json), so
-#: lanes stay at least 512 wide (benchmarks/lanes.json: 512 lanes on blocks of 2048 beat 2048 on 8192)
-LANE_DIVISOR = 4
+#: of lanes.  A block ends when its last lane is done, so a lane should serve many samples (the
+#: idle tail is about one sample's time per block); but 256 lanes stepped ~10 % slower per
+#: vehicle than 512, so lanes stay at least 512 wide (docs/basins.md, "Lanes that refill")
+LANE_DIVISOR = 16
 MIN_LANES = 512
 
 

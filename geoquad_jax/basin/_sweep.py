@@ -661,7 +661,7 @@ def sweep(
       grid: ``{name: values}``, ``[(name, values), ...]`` or specs ``["kR=1:30:20", "kOmega=0.5,1,2"]``
         (``log``: the ``START:STOP:N`` specs geometrically spaced); names in :data:`AXES`.
       out: the folder (chunks + manifest as a basin study, then ``sweep.json`` and ``atlas.png``);
-        None: in memory.  ``resume``, ``overwrite``, ``chunk_size`` (default: 4096),
+        None: in memory.  ``resume``, ``overwrite``, ``chunk_size`` (default: 4096; on resume the folder's),
         ``progress``, ``devices``, ``micro_batch``, ``process_index``, ``process_count``,
         ``max_chunks``: as :func:`~geoquad_jax.basin.run_study` (a resume of a folder that holds
         another grid or base config is refused).
@@ -675,7 +675,7 @@ def sweep(
     incomplete, e.g. under ``max_chunks`` or with several processes).
     """
     from ..vehicles import record
-    from ._runner import DEFAULT_CHUNK, run_study
+    from ._runner import run_study
 
     if isinstance(grid, (list, tuple)) and log:
         grid = [parse_grid(g, log=True) if isinstance(g, str) else g for g in grid]
@@ -689,7 +689,7 @@ def sweep(
         out,
         resume=resume,
         overwrite=overwrite,
-        chunk_size=DEFAULT_CHUNK if chunk_size is None else chunk_size,
+        chunk_size=chunk_size,  # None: the folder's on resume, else DEFAULT_CHUNK
         progress=progress,
         devices=devices,
         micro_batch=micro_batch,
