@@ -27,8 +27,8 @@ from ._common import machine_info, run_rows
 def _row(spec: str) -> dict:
     parts = spec.split(":")
     r = {"policy": parts[0], "t_final": float(parts[1]), "chunk": None if parts[2] == "default" else int(parts[2])}
-    r["micro_batch"] = int(parts[3]) if len(parts) > 3 else None
-    r["lanes"] = int(parts[4]) if len(parts) > 4 else None
+    r["micro_batch"] = int(parts[3]) if len(parts) > 3 and parts[3] else None  # empty: the default
+    r["lanes"] = int(parts[4]) if len(parts) > 4 and parts[4] else None
     if r["policy"] not in ("full", "early"):
         raise SystemExit(f"row {spec!r}: policy must be full or early")
     return r

@@ -40,3 +40,15 @@ def test_tiny_suite_writes_finite_figures(tmp_path):
     assert all(r["finite"] for r in res["throughput"]["rows"])
     assert res["limits"]["costs"][0]["flops_per_vehicle_step"] > 0
     assert "Summary" in (out / "RESULTS.md").read_text()
+
+
+def test_lane_tail_replays_the_refill_order():
+    """benchmarks/lane_tail.py: lanes take the next sample when theirs is done; a block ends
+    with its last lane; blocks are independent (counts in lane-periods, by hand)."""
+    from benchmarks.lane_tail import lane_steps
+
+    assert lane_steps([1, 1, 1, 1], 4, 2) == 2 * 2  # two rounds on two lanes
+    assert lane_steps([3, 1, 1, 1], 4, 2) == 3 * 2  # lane 1 serves three samples while lane 0 one
+    assert lane_steps([1, 1, 1, 3], 4, 2) == 4 * 2  # the long one taken last: a tail of 2
+    assert lane_steps([2, 2, 5], 2, 4) == 2 * 2 + 5 * 1  # blocks of 2: (2, 2) on 2 lanes, (5) on 1
+    assert lane_steps([1, 2, 3], 8, 8) == 3 * 3  # more lanes than samples: min(lanes, block)
