@@ -52,8 +52,8 @@ def main(argv=None):
 
     import numpy as np
 
-    from geoquad_jax.basin import load_study
     from geoquad_jax._rollout import lane_period
+    from geoquad_jax.basin import load_study
 
     res = load_study(a.study)
     if "steps_run" not in res.data:
