@@ -414,10 +414,17 @@ def test_resume_after_interruption_gives_identical_files(reference, small_cfg, t
 
 
 @pytest.mark.slow
-def test_chunk_size_does_not_change_results(reference, small_cfg):
-    _, ref = reference
-    # other chunk boundaries: sample i sits in another lane of another micro-batch
-    res = basin.run_study(small_cfg, None, chunk_size=96, progress=False)
+@pytest.mark.usefixtures("users_fusion_emitters")
+def test_chunk_size_does_not_change_results():
+    """Other chunk boundaries: sample i sits in another lane of another block.  Bit for bit
+    between two programs, so under the compiler options users get (tests/conftest.py): under
+    the suite's older fusion emitters the final_* of samples decided early differed in the last
+    float32 bit between chunks of 32 and 96.  Its own seed: programs of its own (the compiled-
+    program cache does not key on compiler options)."""
+    cfg = basin.BasinConfig(**{**SMALL, "seed": 12})
+    ref = basin.run_study(cfg, None, chunk_size=32, progress=False)
+    res = basin.run_study(cfg, None, chunk_size=96, progress=False)
+    assert (ref.data["decided_step"] >= 0).sum() >= 32  # lanes that refill, with early decisions
     for k, v in ref.data.items():
         np.testing.assert_array_equal(res.data[k], v, err_msg=k)
 
