@@ -233,6 +233,22 @@ def interleaved(fns: dict, repeats=5, quiet=True):
     }
 
 
+def parse_rows_args(ap, argv, child):
+    """Add ``--out`` and the hidden ``--_child`` to the parser ``ap`` of a :func:`run_rows`
+    benchmark and parse ``argv``; in the child process run ``child(opt)`` and return None,
+    else return the parsed arguments."""
+    import argparse
+    import json
+
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a._child is not None:
+        child(json.loads(a._child))
+        return None
+    return a
+
+
 def run_rows(module: str, opt: dict, res: dict, key: str, out: str | None, show) -> int:
     """Run ``python -m MODULE --_child JSON(opt)`` with 2 host devices (the repository on its
     path) and collect the JSON lines it prints into ``res[key]``, calling ``show(row)`` on each

@@ -27,7 +27,7 @@ import json
 import os
 import sys
 
-from ._common import machine_info, run_rows
+from ._common import machine_info, parse_rows_args, run_rows
 
 STUDIES = {
     "attitude": dict(mode="attitude", t_final=4.0, dt=2e-3),
@@ -119,11 +119,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.early_equality", description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=100_000)
     ap.add_argument("--studies", default=",".join(STUDIES))
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
-    if a._child is not None:
-        _child(json.loads(a._child))
+    a = parse_rows_args(ap, argv, _child)
+    if a is None:  # the child process
         return 0
     studies = a.studies.split(",")
     bad = [s for s in studies if s not in STUDIES]

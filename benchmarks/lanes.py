@@ -21,7 +21,7 @@ import json
 import os
 import sys
 
-from ._common import machine_info, run_rows
+from ._common import machine_info, parse_rows_args, run_rows
 
 
 def _row(spec: str) -> dict:
@@ -57,7 +57,7 @@ def _child(opt):
         kw = dict(chunk_size=r["chunk"], micro_batch=r["micro_batch"], lanes=r["lanes"], progress=False)
         # warm-up: one chunk with the row's program (the first run of a program in a process ran
         # up to 1.6x slower than the next, beyond its compile: not the row's figure)
-        chunk = basin.default_chunk_size(cfg) if r["chunk"] is None else r["chunk"]
+        chunk = min(basin.default_chunk_size(cfg) if r["chunk"] is None else r["chunk"], cfg.n_samples)
         warm = basin.run_study(dataclasses.replace(cfg, n_samples=min(chunk, cfg.n_samples)), None, **kw)
         t0 = time.perf_counter()
         res = basin.run_study(cfg, None, **kw)
@@ -84,11 +84,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.lanes", description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=65536)
     ap.add_argument("--rows", default="full:5:default,early:5:default,early:5:4096,early:20:default")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--_child", default=None, help=argparse.SUPPRESS)
-    a = ap.parse_args(argv)
-    if a._child is not None:
-        _child(json.loads(a._child))
+    a = parse_rows_args(ap, argv, _child)
+    if a is None:  # the child process
         return 0
     opt = {"n": a.samples, "rows": [_row(s) for s in a.rows.split(",")]}
     res = {"command": "python -m benchmarks.lanes " + " ".join(argv if argv is not None else sys.argv[1:])}
