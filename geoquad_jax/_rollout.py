@@ -58,6 +58,22 @@ within the block; blocks never raise a flag that per-step checks would not).
 Non-finiteness that does not last until the block end (a NaN that becomes finite again
 within K steps) is not seen; NaN and Inf propagate through the step.
 
+Derivatives of frozen samples
+-----------------------------
+``jax.grad`` / ``jax.jvp`` of a rollout are finite wherever its value is, also when a sample
+of the batch freezes: a sample frozen at a block's end gets **no derivative through the steps
+of that block or of any later block** (its state's derivative is that of the held state; its
+summary's derivative stays the one at the block start, though the summary's value keeps the
+block's updates; its saved records of that block carry none).  Without this rule reverse mode
+multiplies the zero cotangent of the discarded, non-finite trajectory by its non-finite
+partial derivatives, and 0 x inf = NaN summed over the batch made the gradient of shared
+gains NaN for the whole batch (one frozen sample in 4096 did, at 1000 steps).  The rule is a
+``jax.custom_jvp`` on the block (:func:`_drop_frozen`): the primal program is unchanged; a
+differentiated one runs each block once more (the freeze mask is known only after the block),
+and shared params / gains / maneuver with a tangent enter the block's tangent pass one copy
+per sample.  Forward and reverse mode give the same derivative
+(tests/test_frozen_gradients.py).
+
 Batching is applied to the single-vehicle step from outside, at one place
 (:func:`batched`): ``jax.vmap`` or the struct-of-arrays transformation of ``_soa.py``,
 both with the batch as the LAST axis.  Chunking and devices are ``_parallel.py``'s.
@@ -65,6 +81,7 @@ both with the batch as the LAST axis.  Chunking and devices are ``_parallel.py``
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -266,7 +283,8 @@ def rollout(
     :class:`Batch`).  ``check_every``: the block length K of the finiteness / drift checks
     and the freeze (:func:`check_block`; 1: at every step).  ``remat`` checkpoints the step
     (reverse-mode gradients then store one carry per step).  Pure and traceable: jit, grad,
-    jvp and vmap it from outside.
+    jvp and vmap it from outside (a frozen sample's derivative: the module docstring,
+    "Derivatives of frozen samples").
     """
     rec = summary.record is not None
     se = int(save_every) if rec else 1
@@ -275,7 +293,15 @@ def rollout(
         summary, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit, batch=batch
     )
 
-    block_of = _block(fast, vboundary, K, maneuver, remat)
+    have = (False, False, False) if batch is None else (batch.params, batch.gains, batch.maneuver)
+
+    def refast(pb, kb, mb):  # the step with params / gains / maneuver per sample (the derivative rule)
+        if batch is None:
+            return None
+        b = dataclasses.replace(batch, params=pb, gains=kb, maneuver=mb)
+        return _pieces(summary, dt=dt, n_steps=n_steps, integrator=integrator, motor_limit=motor_limit, batch=b)[0]
+
+    block_of = _block(fast, vboundary, K, maneuver, remat, refast, have)
     m = max(K // se, 1)  # saved samples per block
 
     def block(carry, n0):
@@ -312,33 +338,119 @@ def rollout(
     return vfinish(ssN, vfinal(sN, flN, maneuver, params, gains), recs)
 
 
-def _block(fast, vboundary, K: int, maneuver, remat: bool = False):
+def _block(fast, vboundary, K: int, maneuver, remat: bool = False, refast=None, have=(False, False, False)):
     """``block(carry, n0, params, gains) -> (carry, (parts, fix, nonfin))``: K steps without
     checks, then the checks and the freeze at the block end (the module docstring).  ``n0``:
     the block's first step index, a scalar, or one per lane, or the pair (the step's, the
-    summary's per lane) (:func:`rollout_lanes`).  The one block of both time loops."""
+    summary's per lane) (:func:`rollout_lanes`).  The one block of both time loops.
 
-    def inner(carry, n, p, k):  # one step, no checks (a held sample's step result is discarded)
-        s, fl, ss, hold = carry
-        s, fl, ss, parts = fast(s, fl, ss, hold, *n[:1], maneuver, p, k, *n[1:])
-        return (s, fl, ss, hold), parts
+    ``refast``: None (no derivative rule: :func:`rollout_lanes`), or ``refast(pb, kb, mb)``,
+    the step batched with params / gains / maneuver per sample where True (``None`` as
+    ``refast`` returns for a single vehicle); ``have``: those of the rollout's batch.  The block then has the derivative rule of
+    :func:`_drop_frozen`: a sample frozen at the block end gets no derivative from the block's
+    steps (reverse-mode gradients stay finite; "Derivatives of frozen samples")."""
 
-    if remat:
-        inner = jax.checkpoint(inner)
+    def make(fast_):
+        def inner(carry, n, p, k, man):  # one step, no checks (a held sample's step result is discarded)
+            s, fl, ss, hold = carry
+            s, fl, ss, parts = fast_(s, fl, ss, hold, *n[:1], man, p, k, *n[1:])
+            return (s, fl, ss, hold), parts
 
-    def block(carry, n0, params, gains):
-        # the block's start and end materialized: the step never fuses with the boundary, so it
-        # compiles to the same code whatever K (a sample's values do not depend on K)
-        carry = lax.optimization_barrier(carry)
-        s0b, _, ss0b, hold = carry
-        n0s = tuple(jnp.asarray(a, jnp.int32) for a in (n0 if isinstance(n0, tuple) else (n0,)))
-        ns = tuple(a + jnp.arange(K, dtype=jnp.int32).reshape((K,) + (1,) * a.ndim) for a in n0s)
-        (s1, fl1, ss1, _), parts = lax.scan(lambda c, n: inner(c, n, params, gains), carry, ns)
-        s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
-        s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
-        return (s, fl, ss, frozen), (parts, fix, nonfin)
+        if remat:
+            inner = jax.checkpoint(inner)
 
-    return block
+        def block(carry, n0, params, gains, man):
+            # the block's start and end materialized: the step never fuses with the boundary, so it
+            # compiles to the same code whatever K (a sample's values do not depend on K)
+            carry = lax.optimization_barrier(carry)
+            s0b, _, ss0b, hold = carry
+            n0s = tuple(jnp.asarray(a, jnp.int32) for a in (n0 if isinstance(n0, tuple) else (n0,)))
+            ns = tuple(a + jnp.arange(K, dtype=jnp.int32).reshape((K,) + (1,) * a.ndim) for a in n0s)
+            (s1, fl1, ss1, _), parts = lax.scan(lambda c, n: inner(c, n, params, gains, man), carry, ns)
+            s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
+            s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
+            return (s, fl, ss, frozen), (parts, fix, nonfin)
+
+        return block
+
+    raw = make(fast)
+    if refast is None:
+        return lambda carry, n0, params, gains: raw(carry, n0, params, gains, maneuver)
+    safe = _drop_frozen(raw, lambda flags: make(refast(*flags) or fast), have)
+    return lambda carry, n0, params, gains: safe(carry, n0, params, gains, maneuver)
+
+
+def _drop_frozen(raw, raw_for, have=(False, False, False)):
+    """``raw(carry, n0, params, gains, maneuver)`` (a block) with a derivative rule that gives
+    a sample frozen at the block end (``carry[3]`` of the result) no derivative through the
+    block's steps: every input tangent of such a sample is zeroed before the steps (its state
+    leaves the block as the block-start state, whose tangent passes through the freeze's
+    select).  Without it, reverse mode multiplies the zero cotangent of the discarded
+    (non-finite) trajectory by its non-finite partial derivatives, and 0 x inf = NaN reaches
+    the gains of the whole batch.  The zeroing needs the freeze mask, known only after the
+    block ran, so the rule runs the block once more (forward and reverse mode alike; the
+    primal program is unchanged).  ``raw_for((pb, kb, mb))``: the block with params / gains /
+    maneuver batched per sample where True; ``have``: those batched in ``raw`` (a shared
+    argument with a tangent is given one copy per sample, so that its tangent can be zeroed
+    per sample)."""
+    from jax.custom_derivatives import SymbolicZero
+
+    blk = jax.custom_jvp(raw)
+    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+
+    def rule(primals, tangents):
+        carry, n0, params, gains, man = primals
+        out = raw(*primals)
+        drop = out[0][3]  # frozen at the block end: (B,) batched, () single vehicle
+        per_sample = jnp.ndim(drop) > 0
+        width = jnp.shape(drop)[-1] if per_sample else None
+        args = [carry, params, gains, man]
+        targs = [tangents[0], tangents[2], tangents[3], tangents[4]]
+        flags = [bool(h) for h in have]
+        for i in (1, 2, 3):
+            has_t = any(not is_zero(t) for t in jax.tree_util.tree_leaves(targs[i], is_leaf=is_zero))
+            if per_sample and has_t and not flags[i - 1]:
+                bc = lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (width,))  # noqa: E731
+                args[i] = jax.tree_util.tree_map(bc, args[i])
+                targs[i] = jax.tree_util.tree_map(lambda t: t if is_zero(t) else bc(t), targs[i], is_leaf=is_zero)
+                flags[i - 1] = True
+        leaves, tdef = jax.tree_util.tree_flatten(args)
+        tleaves = jax.tree_util.tree_leaves(targs, is_leaf=is_zero)
+        at = [j for j, t in enumerate(tleaves) if not is_zero(t)]
+        kill = lambda t: jnp.where(drop, jnp.zeros((), t.dtype), t)  # noqa: E731  (per sample: the last axis)
+        block_b = raw_for(tuple(flags)) if tuple(flags) != tuple(bool(h) for h in have) else raw
+
+        def g(*vals):
+            full = list(leaves)
+            for j, v in zip(at, vals):
+                full[j] = v
+            c, p, k, m = jax.tree_util.tree_unflatten(tdef, full)
+            return block_b(c, n0, p, k, m)
+
+        if not at:
+            return out, jax.tree_util.tree_map(SymbolicZero.from_primal_value, out)
+        _, t_out = jax.jvp(g, tuple(leaves[j] for j in at), tuple(kill(tleaves[j]) for j in at))
+        # a frozen sample leaves the block with its block-start state and (as far as derivatives
+        # go) its block-start summary; its records of the block carry none.  (The selects on both
+        # sides: forward mode needs this one, reverse mode the one on the inputs above.)
+        (t_s, t_fl, t_ss, t_fr), (t_parts, t_fix, t_nf) = t_out
+        keep = lambda new, old: jnp.where(drop, _dense(old, new), new)  # noqa: E731
+        t_s = jax.tree_util.tree_map(keep, t_s, tangents[0][0], is_leaf=is_zero)
+        t_ss = jax.tree_util.tree_map(keep, t_ss, tangents[0][2], is_leaf=is_zero)
+        t_parts = jax.tree_util.tree_map(lambda t: t if t.dtype == jax.dtypes.float0 else kill(t), t_parts)
+        return out, ((t_s, t_fl, t_ss, t_fr), (t_parts, t_fix, t_nf))
+
+    blk.defjvp(rule, symbolic_zeros=True)
+    return blk
+
+
+def _dense(t, like):
+    """The tangent ``t`` as an array shaped like ``like`` (a SymbolicZero: zeros)."""
+    from jax.custom_derivatives import SymbolicZero
+
+    if isinstance(t, SymbolicZero):
+        return jnp.zeros(jnp.shape(like), like.dtype)
+    return jnp.broadcast_to(t, jnp.shape(like))
 
 
 #: the longest period (steps) between two lane decisions of :func:`rollout_lanes`
