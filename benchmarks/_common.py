@@ -249,6 +249,16 @@ def parse_rows_args(ap, argv, child):
     return a
 
 
+def write_json_atomic(path: str, obj) -> None:
+    """``obj`` as indented JSON into ``path``, atomically (a temporary file, then a rename)."""
+    import json
+
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+        f.write("\n")
+    os.replace(path + ".tmp", path)
+
+
 def run_rows(module: str, opt: dict, res: dict, key: str, out: str | None, show) -> int:
     """Run ``python -m MODULE --_child JSON(opt)`` with 2 host devices (the repository on its
     path) and collect the JSON lines it prints into ``res[key]``, calling ``show(row)`` on each
@@ -262,10 +272,7 @@ def run_rows(module: str, opt: dict, res: dict, key: str, out: str | None, show)
 
     def write():
         if out:
-            with open(out + ".tmp", "w") as f:
-                json.dump(res, f, indent=1)
-                f.write("\n")
-            os.replace(out + ".tmp", out)
+            write_json_atomic(out, res)
 
     res.setdefault(key, [])
     p = subprocess.Popen(

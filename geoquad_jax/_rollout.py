@@ -351,22 +351,23 @@ def _block(fast, vboundary, K: int, maneuver, remat: bool = False, refast=None, 
     steps (reverse-mode gradients stay finite; "Derivatives of frozen samples")."""
 
     def make(fast_):
-        def inner(carry, n, p, k, man):  # one step, no checks (a held sample's step result is discarded)
-            s, fl, ss, hold = carry
-            s, fl, ss, parts = fast_(s, fl, ss, hold, *n[:1], man, p, k, *n[1:])
-            return (s, fl, ss, hold), parts
+        def stepper(man):
+            def inner(carry, n, p, k):  # one step, no checks (a held sample's step result is discarded)
+                s, fl, ss, hold = carry
+                s, fl, ss, parts = fast_(s, fl, ss, hold, *n[:1], man, p, k, *n[1:])
+                return (s, fl, ss, hold), parts
 
-        if remat:
-            inner = jax.checkpoint(inner)
+            return jax.checkpoint(inner) if remat else inner
 
         def block(carry, n0, params, gains, man):
+            inner = stepper(man)
             # the block's start and end materialized: the step never fuses with the boundary, so it
             # compiles to the same code whatever K (a sample's values do not depend on K)
             carry = lax.optimization_barrier(carry)
             s0b, _, ss0b, hold = carry
             n0s = tuple(jnp.asarray(a, jnp.int32) for a in (n0 if isinstance(n0, tuple) else (n0,)))
             ns = tuple(a + jnp.arange(K, dtype=jnp.int32).reshape((K,) + (1,) * a.ndim) for a in n0s)
-            (s1, fl1, ss1, _), parts = lax.scan(lambda c, n: inner(c, n, params, gains, man), carry, ns)
+            (s1, fl1, ss1, _), parts = lax.scan(lambda c, n: inner(c, n, params, gains), carry, ns)
             s1, fl1, ss1 = lax.optimization_barrier((s1, fl1, ss1))
             s, fl, ss, frozen, fix, nonfin = vboundary(s0b, s1, fl1, ss0b, ss1, hold)
             return (s, fl, ss, frozen), (parts, fix, nonfin)
@@ -376,8 +377,23 @@ def _block(fast, vboundary, K: int, maneuver, remat: bool = False, refast=None, 
     raw = make(fast)
     if refast is None:
         return lambda carry, n0, params, gains: raw(carry, n0, params, gains, maneuver)
-    safe = _drop_frozen(raw, lambda flags: make(refast(*flags) or fast), have)
-    return lambda carry, n0, params, gains: safe(carry, n0, params, gains, maneuver)
+    # the maneuver's array leaves are arguments of the derivative rule (differentiable); the
+    # rest of it (callables, Python numbers) stays closed over
+    leaves, tdef = jax.tree_util.tree_flatten(maneuver)
+    at = [i for i, a in enumerate(leaves) if hasattr(a, "__array__")]
+
+    def with_man(blk):
+        def run(carry, n0, params, gains, arrays):
+            full = list(leaves)
+            for i, a in zip(at, arrays):
+                full[i] = a
+            return blk(carry, n0, params, gains, jax.tree_util.tree_unflatten(tdef, full))
+
+        return run
+
+    safe = _drop_frozen(with_man(raw), lambda flags: with_man(make(refast(*flags) or fast)), have)
+    arrays = [leaves[i] for i in at]
+    return lambda carry, n0, params, gains: safe(carry, n0, params, gains, arrays)
 
 
 def _drop_frozen(raw, raw_for, have=(False, False, False)):

@@ -52,3 +52,14 @@ def test_lane_tail_replays_the_refill_order():
     assert lane_steps([1, 1, 1, 3], 4, 2) == 4 * 2  # the long one taken last: a tail of 2
     assert lane_steps([2, 2, 5], 2, 4) == 2 * 2 + 5 * 1  # blocks of 2: (2, 2) on 2 lanes, (5) on 1
     assert lane_steps([1, 2, 3], 8, 8) == 3 * 3  # more lanes than samples: min(lanes, block)
+
+
+def test_lanes_round_ratios_pair_neighbouring_runs():
+    """benchmarks/lanes.py --repeat: each row over its own round's first row (by hand), the
+    median over complete rounds; an incomplete last round is left out."""
+    from benchmarks.lanes import round_ratios
+
+    rows = [{"run_s": t} for t in (10.0, 7.0, 20.0, 15.0, 12.0, 8.4, 99.0)]
+    r = round_ratios(rows, 2)
+    assert r[0]["per_round"] == [1.0, 1.0, 1.0]
+    assert r[1]["per_round"] == [0.7, 0.75, 0.7] and abs(r[1]["median"] - 0.7) < 1e-12

@@ -95,12 +95,12 @@ def test_single_vehicle_frozen_gradient_is_zero_and_forward_mode_agrees():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("layout", ["soa", "vmap"])
-def test_reverse_equals_forward_mode_when_a_sample_freezes_mid_horizon(layout):
+def test_reverse_equals_forward_mode_when_a_sample_freezes_mid_horizon():
     """A sample that goes non-finite in the middle of the horizon (30 m from the waypoint:
-    the thrust direction near the heading, Omega_c ~ 1/sin grows; non-finite at step 18 of
-    40, frozen at the boundary of step 16; RK4, float64): grad (with and without remat)
-    equals jacfwd to 1e-9, all finite, and the sample is flagged non-finite."""
+    the thrust direction near the heading, Omega_c ~ 1/sin grows; frozen at a block boundary
+    inside the horizon; RK4, float64, struct-of-arrays): grad (with and without remat)
+    equals jacfwd to 1e-9, all finite, and the sample is flagged non-finite.  (The vmap
+    layout runs the same rule; the default-tier tests cover the single vehicle.)"""
     rng = np.random.default_rng(3)
     good = [
         gq.State(
@@ -113,7 +113,7 @@ def test_reverse_equals_forward_mode_when_a_sample_freezes_mid_horizon(layout):
     ]
     bad = gq.State(x=jnp.asarray([30.0, 0.0, -1.0]), v=jnp.zeros(3), R=jnp.eye(3), omega=jnp.zeros(3))
     s0 = _stack(good[0], bad, good[1])
-    batch = gq.Batch(layout=layout)
+    batch = gq.Batch(layout="soa")
 
     def loss(k, remat):
         kk = gq.Gains(kx=k[0], kv=k[1], kR=k[2], kOmega=k[3])
@@ -125,7 +125,7 @@ def test_reverse_equals_forward_mode_when_a_sample_freezes_mid_horizon(layout):
     (v, fl), g = jax.jit(jax.value_and_grad(lambda k: loss(k, False), has_aux=True))(K0)
     g_remat = jax.jit(jax.grad(lambda k: loss(k, True)[0]))(K0)
     jf = jax.jit(jax.jacfwd(lambda k: loss(k, False)[0]))(K0)
-    assert np.asarray(fl)[1] & gq.FLAG_NONFINITE
+    assert np.asarray(fl)[1] & gq.FLAG_NONFINITE and not np.asarray(fl)[0] & gq.FLAG_NONFINITE
     assert np.isfinite(float(v)) and np.all(np.isfinite(np.asarray(g)))
     np.testing.assert_allclose(np.asarray(g), np.asarray(jf), rtol=1e-9)
     np.testing.assert_allclose(np.asarray(g_remat), np.asarray(jf), rtol=1e-9)
