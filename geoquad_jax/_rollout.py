@@ -399,9 +399,9 @@ def _block(fast, vboundary, K: int, maneuver, remat: bool = False, refast=None, 
 def _drop_frozen(raw, raw_for, have=(False, False, False)):
     """``raw(carry, n0, params, gains, maneuver)`` (a block) with a derivative rule that gives
     a sample frozen at the block end (``carry[3]`` of the result) no derivative through the
-    block's steps: every input tangent of such a sample is zeroed before the steps (its state
-    leaves the block as the block-start state, whose tangent passes through the freeze's
-    select).  Without it, reverse mode multiplies the zero cotangent of the discarded
+    block's steps: every input tangent of such a sample is zeroed before the steps (for reverse
+    mode), and its output tangents are replaced after them (for forward mode): the state's and
+    the summary's by their block-start tangents, the records' by 0.  Without it, reverse mode multiplies the zero cotangent of the discarded
     (non-finite) trajectory by its non-finite partial derivatives, and 0 x inf = NaN reaches
     the gains of the whole batch.  The zeroing needs the freeze mask, known only after the
     block ran, so the rule runs the block once more (forward and reverse mode alike; the
