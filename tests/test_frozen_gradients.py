@@ -76,7 +76,11 @@ def test_a_frozen_sample_does_not_make_the_batch_gradient_nan(soa_grad):
     (v_bad, fl), g_bad = soa_grad(K0, _stack(GOOD, BAD))
     (v_ok, fl_ok), g_ok = soa_grad(K0, _stack(GOOD, GOOD))
     fl = np.asarray(fl)
-    assert fl[1] & gq.FLAG_NONFINITE and not fl[0] & gq.FLAG_NONFINITE and not np.any(np.asarray(fl_ok) & 8)
+    assert (
+        fl[1] & gq.FLAG_NONFINITE
+        and not fl[0] & gq.FLAG_NONFINITE
+        and not np.any(np.asarray(fl_ok) & gq.FLAG_NONFINITE)
+    )
     assert np.isfinite(float(v_bad))
     g_bad, g_ok = np.asarray(g_bad), np.asarray(g_ok)
     assert np.all(np.isfinite(g_bad)) and np.all(np.abs(g_ok) > 0)
